@@ -31,6 +31,8 @@ __all__ = ["Config"]
 
 ENERGY_VARIABLES = ("total", "thermal")
 TENSILE_ENERGY = ("paper", "conservative")
+RESISTIVITY_SIGNALS = ("fast", "shear")
+CHECKS = ("raise", "off")
 
 
 def _float(x):
@@ -64,6 +66,21 @@ class Config(eqx.Module):
             conserved exactly and the work of R heats the gas). Static.
         viscosity, resistivity, conductivity: dissipation switches (`jspmhd.switches`) with
             their strengths; ``alpha_max = 0`` turns a term off.
+        borve_correction: subtract B_a (div B)_a, with div B in the symmetric form of the
+            force, from the acceleration (Borve, Omang & Trulsen 2001; Phantom does it). The
+            anisotropic force (13) contains that term; removing it cures the tensile
+            instability at every beta (the grid-scale mode of beta < 1 regions) at the price
+            of exact momentum conservation (the error is proportional to div B). Its work is
+            kept in e (u unchanged), like eq. (16) for R. Static, False (the paper).
+        resistivity_signal: signal speed of the artificial resistivity: ``"fast"`` (the
+            viscosity's v_sig, Price & Monaghan 2004a, the paper) or ``"shear"``
+            (|v_ab x r_hat|, Price et al. 2018 as in Phantom: vanishes in uniform flows and
+            for compression, far less diffusive for transverse fields). Static.
+        drift_fixed: move ``fixed`` particles with their own velocity (inflow boundaries);
+            False keeps them in place. Static.
+        checks: ``"raise"``: runtime checks inside compiled code (``eqx.error_if``: the h
+            solve did not converge) raise; ``"off"``: they are not traced (vmapped parameter
+            scans, where one bad member must not abort the batch). Static.
         viscosity_beta: beta in the signal velocity v_sig = (c_a + c_b - beta v_ab.r)/2 (2).
         courant: C_cour of the time step (0.3); force_factor: C_force (0.25).
         energy_variable: ``"total"`` (e = v^2/2 + u + B^2/2rho, eq. 16) or ``"thermal"`` (u).
@@ -80,6 +97,10 @@ class Config(eqx.Module):
     tensile_eps: Array = eqx.field(default=0.8, converter=_float)
     tensile_n: Array = eqx.field(default=5.0, converter=_float)
     tensile_energy: str = eqx.field(static=True, default="paper")
+    borve_correction: bool = eqx.field(static=True, default=False)
+    resistivity_signal: str = eqx.field(static=True, default="fast")
+    drift_fixed: bool = eqx.field(static=True, default=False)
+    checks: str = eqx.field(static=True, default="raise")
     viscosity: AbstractSwitch = eqx.field(default_factory=MorrisMonaghan)
     resistivity: AbstractSwitch = eqx.field(default_factory=TriccoPrice2013)
     conductivity: AbstractSwitch = eqx.field(default_factory=Price2008)
@@ -124,6 +145,14 @@ class Config(eqx.Module):
             raise ValueError(
                 f"tensile_energy: got {self.tensile_energy!r}; allowed: {TENSILE_ENERGY}"
             )
+        if self.resistivity_signal not in RESISTIVITY_SIGNALS:
+            raise ValueError(f"resistivity_signal: got {self.resistivity_signal!r}; allowed: "
+                             f"{RESISTIVITY_SIGNALS}")
+        if self.checks not in CHECKS:
+            raise ValueError(f"checks: got {self.checks!r}; allowed: {CHECKS}")
+        for name in ("borve_correction", "drift_fixed"):
+            if not isinstance(getattr(self, name), bool | np.bool_):
+                raise ValueError(f"{name}: must be True or False, got {getattr(self, name)!r}")
         if not isinstance(self.kernel, AbstractKernel):
             raise ValueError(f"kernel: allowed: {', '.join(sorted(KERNELS))}")
         if not (0.0 < self.density_tolerance < 1.0):

@@ -52,7 +52,10 @@ class IdealGas(AbstractEOS):
         return (self.gamma - 1.0) * rho * u
 
     def sound_speed(self, rho, u):
-        return jnp.sqrt(self.gamma * (self.gamma - 1.0) * jnp.maximum(u, 0.0))
+        # c = 0 for u <= 0, with a finite (zero) derivative there: sqrt is not evaluated at 0
+        positive = u > 0
+        u_safe = jnp.where(positive, u, 1.0)
+        return jnp.where(positive, jnp.sqrt(self.gamma * (self.gamma - 1.0) * u_safe), 0.0)
 
     def internal_energy(self, rho, pressure):
         return pressure / ((self.gamma - 1.0) * rho)

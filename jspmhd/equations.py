@@ -24,7 +24,12 @@ from .dissipation import dissipation_rates, fast_speed_along
 from .energy import thermal_energy_rate, total_energy_rate
 from .gradients import Gradients, gradient_estimates
 from .induction import density_rate, induction_rate
-from .momentum import momentum_rate, stress_projections, tensile_acceleration
+from .momentum import (
+    divergence_B_symmetric,
+    momentum_rate,
+    stress_projections,
+    tensile_acceleration,
+)
 from .switches import SwitchInputs
 from .tensile import tensile_factor
 
@@ -125,12 +130,15 @@ def _derivatives(particles: Particles, config: Config) -> Derivatives:
     nlist = _nb.build(cap, particles.x, particles.h, box)
     nlist, pairs, m_b, dens = solve_state_density(particles, config, nlist)
     tol = config.density_tolerance
-    h = eqx.error_if(
-        dens.h,
-        (dens.info[1] > tol) & ~nlist.overflow,
-        "density: the smoothing-length iteration did not converge (h = hfact (m/rho)^(1/ndim) "
-        "has no solution within the iteration limit; check masses and positions)",
-    )
+    h = dens.h
+    if config.checks == "raise":
+        h = eqx.error_if(
+            h,
+            (dens.info[1] > tol) & ~nlist.overflow,
+            "density: the smoothing-length iteration did not converge (h = hfact "
+            "(m/rho)^(1/ndim) has no solution within the iteration limit; check masses and "
+            "positions)",
+        )
     rho, omega = dens.rho, dens.omega
     idx, r, rhat = pairs.idx, pairs.r, pairs.rhat
     v, Brho = particles.v, particles.Brho
@@ -174,6 +182,11 @@ def _derivatives(particles: Particles, config: Config) -> Derivatives:
     drhodt = density_rate(m_b, v_ab, gradW_a, omega)
     dudt = thermal_energy_rate(m_b, v_ab, gradW_a, P, coef_a)
     dedt = total_energy_rate(m_b, v_a, v_b, iso_a, aniso_a, iso_b, aniso_b)
+    if config.borve_correction:  # subtract B_a (div B)_a, div B in the force's own form
+        dvdt_divB = B.T * divergence_B_symmetric(m_b, B_a, B_b, gradW_a, gradW_b, coef_a,
+                                                 coef_b)[None]
+        dvdt = dvdt - dvdt_divB
+        dedt = dedt - dot(v.T, dvdt_divB)  # its work goes into e, u unchanged
 
     # tensile correction (14-15)
     R = tensile_factor(kernel, r, h[:, None], h_b, config.hfact, config.tensile_eps,
@@ -196,6 +209,7 @@ def _derivatives(particles: Particles, config: Config) -> Derivatives:
         P_b=P_b, rho_a=rho, rho_b=rho_b, Fbar=Fbar, cf_a=cf_a, cf_b=cf_b,
         alpha_a=alpha, alpha_b=alpha_b, alphaB_a=alpha_B, alphaB_b=alphaB_b,
         alphau_a=alpha_u, alphau_b=alphau_b, beta=config.viscosity_beta,
+        resistivity_signal=config.resistivity_signal,
     )
     dvdt = (dvdt + diss.dvdt).T
     dBrhodt = (dBrhodt + diss.dBrhodt).T

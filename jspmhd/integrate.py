@@ -88,11 +88,15 @@ def kick(particles: Particles, rates: Rates, dt) -> Particles:
 
 
 def drift(particles: Particles, velocity: Array, dt, config: Config) -> Particles:
-    """Positions advanced by ``dt * velocity[:, :ndim]`` (not for fixed particles), then wrapped
-    into the box on periodic axes."""
+    """Positions advanced by ``dt * velocity[:, :ndim]`` (fixed particles only with
+    ``config.drift_fixed``, and then with their own velocity), then wrapped into the box on
+    periodic axes."""
     ndim = particles.ndim
     x = particles.x + dt * velocity[:, :ndim]
-    x = jnp.where(particles.fixed[:, None], particles.x, x)
+    if config.drift_fixed:
+        x = jnp.where(particles.fixed[:, None], particles.x + dt * particles.v[:, :ndim], x)
+    else:
+        x = jnp.where(particles.fixed[:, None], particles.x, x)
     return dataclasses.replace(particles, x=config.box.wrap(x))
 
 

@@ -4,6 +4,15 @@
                         + S_b/(Omega_b rho_b^2) . grad W_ab(h_b) ],
     S^ij = -(P + B^2/2) delta^ij + B^i B^j.
 
+With ``Config.borve_correction`` the divergence term in the same symmetric form as the
+anisotropic force,
+
+    (div B)_a^sym = sum_b m_b [ B_a . grad W_ab(h_a)/(Omega_a rho_a^2)
+                              + B_b . grad W_ab(h_b)/(Omega_b rho_b^2) ],
+
+(~ (div B)_a / rho_a) times B_a is subtracted from dv_a/dt (Borve, Omang & Trulsen 2001;
+Price 2012, sec. 4.1): it is the part of (13) that makes the force tensile where B^2/2 > P.
+
 Only the first nu components of B take part in B . grad W; the force has 3 components.
 Vectors are component-first (see `jspmhd._pairs`).
 """
@@ -15,7 +24,12 @@ from jaxtyping import Array
 
 from ._pairs import dot, pad3
 
-__all__ = ["stress_projections", "momentum_rate", "tensile_acceleration"]
+__all__ = [
+    "stress_projections",
+    "momentum_rate",
+    "tensile_acceleration",
+    "divergence_B_symmetric",
+]
 
 
 def stress_projections(P: Array, B: Array, coef: Array, gradW: Array):
@@ -49,3 +63,18 @@ def momentum_rate(m_b: Array, iso_a, aniso_a, iso_b, aniso_b) -> Array:
 def tensile_acceleration(m_b: Array, R: Array, aniso_a, aniso_b) -> Array:
     """Acceleration of the correction R_ij = -R B_i B_j added to S in (13), (3, N)."""
     return -jnp.sum((m_b * R)[None] * (aniso_a + aniso_b), axis=-1)
+
+
+def divergence_B_symmetric(m_b: Array, B_a, B_b, gradW_a, gradW_b, coef_a, coef_b) -> Array:
+    """The symmetric divergence estimate (~ (div B)_a / rho_a) that multiplies B_a in the
+    force (Borve correction), (N,).
+
+    Args: m_b (N, K); B_a (3, N, 1), B_b (3, N, K); gradW_a, gradW_b (ndim, N, K) with h_a
+    and h_b; coef_a (N,) and coef_b (N, K): 1/(Omega rho^2).
+
+    Returns: sum_b m_b [B_a . grad W(h_a) coef_a + B_b . grad W(h_b) coef_b], (N,); B_a times
+    it is the acceleration subtracted from (13).
+    """
+    ndim = gradW_a.shape[0]
+    return jnp.sum(m_b * (coef_a[:, None] * dot(B_a, gradW_a, ndim)
+                          + coef_b * dot(B_b, gradW_b, ndim)), axis=-1)

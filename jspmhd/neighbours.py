@@ -562,7 +562,11 @@ def _sized(cells_per_axis, positions, h, box, support, skin, multiplier, minimum
         t = max(t, minimum.candidates())
     # round up, so that similar states share capacities and hence compiled functions
     k, c, t = _round_up(k, 4), _round_up(c, 2), _round_up(t, 8)
-    t = min(t, probe.stencil_cells * c)
+    # never more than the particles there are (a headroom factor on a count near N would
+    # otherwise make re-allocation grow the buffers without bound)
+    n = x.shape[0]
+    k, c = min(k, max(n - 1, 1)), min(c, n)
+    t = min(t, probe.stencil_cells * c, n)
     cap = NeighbourCapacity(k, c, cells_per_axis, support, skin, stencil_capacity=t)
     return build(cap, x, h, box)
 
