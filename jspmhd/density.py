@@ -19,7 +19,13 @@ from jaxtyping import Array
 
 from .kernels import AbstractKernel
 
-__all__ = ["solve_smoothing_length", "density_sum", "DensityResult", "density"]
+__all__ = [
+    "solve_smoothing_length",
+    "density_sum",
+    "DensityResult",
+    "density",
+    "density_on_list",
+]
 
 
 def _residual(kernel, ndim, r, m, m_b, hfact, h):
@@ -138,3 +144,27 @@ def density(kernel, ndim, r, m, m_b, hfact, h0, h_upper, *, tolerance, max_itera
     drho_dh = m * dw_self + jnp.sum(m_b * kernel.dh(r, h[:, None], ndim), axis=-1)
     omega = 1.0 + h / (ndim * rho) * drho_dh
     return DensityResult(h=h, rho=rho, omega=omega, info=info)
+
+
+def density_on_list(x: Array, m: Array, idx: Array, h0: Array, config, *, skin=None):
+    """Pair geometry, neighbour masses and the h/rho solve of positions on a neighbour list.
+
+    Args:
+        x: positions (N, ndim); m: masses (N,); idx: neighbour indices (N, K) padded with N.
+        h0: first guess of h (N,); the solve looks for h below ``h0 (1 + skin)``.
+        config: the `Config` (box, kernel, hfact, tolerances).
+        skin: the list's relative skin (default ``config.neighbours.skin``).
+
+    Returns:
+        (pairs, m_b, result): the `jspmhd._pairs.Pairs`, the (N, K) neighbour masses (0 for
+        padding) and the `DensityResult`.
+    """
+    from ._pairs import gather, pair_geometry
+
+    skin = config.neighbours.skin if skin is None else skin
+    pairs = pair_geometry(x, idx, config.box)
+    m_b = jnp.where(pairs.mask, gather(m, idx), 0.0)
+    result = density(config.kernel, config.box.ndim, pairs.r, m, m_b, config.hfact, h0,
+                     h0 * (1.0 + skin), tolerance=config.density_tolerance,
+                     max_iterations=config.max_density_iterations)
+    return pairs, m_b, result

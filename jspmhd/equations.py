@@ -17,9 +17,9 @@ from jaxtyping import Array
 
 from . import neighbours as _nb
 from ._config import Config
-from ._pairs import Pairs, as_columns, dot, gather, gather_vector, pair_geometry, safe_sqrt
+from ._pairs import Pairs, as_columns, dot, gather, gather_vector, safe_sqrt
 from ._state import Particles
-from .density import DensityResult, density
+from .density import DensityResult, density_on_list
 from .dissipation import dissipation_rates, fast_speed_along
 from .energy import thermal_energy_rate, total_energy_rate
 from .gradients import Gradients, gradient_estimates
@@ -103,23 +103,16 @@ def solve_state_density(
     """Neighbour list, pair geometry, neighbour masses and the h/rho solve of a state, with one
     rebuild of the list (inside ``lax.cond``) if h outgrows its skin."""
     cap = config.neighbours
-    x, m, box, kernel = particles.x, particles.m, config.box, config.kernel
-    ndim = particles.ndim
+    x, m = particles.x, particles.m
 
     def attempt(nl, h0):
-        pairs = pair_geometry(x, nl.idx, box)
-        m_b = jnp.where(pairs.mask, gather(m, nl.idx), 0.0)
-        dens = density(
-            kernel, ndim, pairs.r, m, m_b, config.hfact, h0, h0 * (1.0 + cap.skin),
-            tolerance=config.density_tolerance, max_iterations=config.max_density_iterations,
-        )
-        return nl, pairs, m_b, dens
+        return (nl, *density_on_list(x, m, nl.idx, h0, config))
 
     first = attempt(nlist, particles.h)
 
     def rebuild(state):
         h = jax.lax.stop_gradient(state[3].h)
-        return attempt(_nb.build(cap, x, h, box), h)
+        return attempt(_nb.build(cap, x, h, config.box), h)
 
     return jax.lax.cond(first[3].info[2] > 0, rebuild, lambda s: s, first)
 

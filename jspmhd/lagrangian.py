@@ -27,9 +27,9 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 from ._config import Config
-from ._pairs import as_columns, dot, gather, gather_vector, pair_geometry
+from ._pairs import as_columns, dot, gather_vector
 from ._state import Particles
-from .density import density
+from .density import density_on_list
 from .equations import _derivatives, ensure_neighbours, internal_energy, solve_state_density
 from .neighbours import build
 
@@ -77,14 +77,7 @@ def action(particles: Particles, config: Config) -> Action:
 
 def _density_at(act: Action, x: Array) -> Array:
     """Density sum (12) with h solved (implicitly differentiable) at positions x, (N,)."""
-    p, cfg = act.particles, act.config
-    pairs = pair_geometry(x, act.idx, cfg.box)
-    dens = density(
-        cfg.kernel, p.ndim, pairs.r, p.m, act.m_b, cfg.hfact, act.h0,
-        act.h0 * (1.0 + cfg.neighbours.skin), tolerance=cfg.density_tolerance,
-        max_iterations=cfg.max_density_iterations,
-    )
-    return dens.rho
+    return density_on_list(x, act.particles.m, act.idx, act.h0, act.config)[2].rho
 
 
 def _constraint(act: Action, xi: Array) -> Array:
@@ -150,13 +143,7 @@ def rates(particles: Particles, config: Config) -> dict[str, Array]:
 def _state_energy(particles: Particles, config: Config, idx, x, v, Brho, energy):
     """Total energy sum m (v^2/2 + u + B^2/2rho) as a function of the evolved variables."""
     p = eqx.tree_at(lambda q: (q.x, q.v, q.Brho, q.energy), particles, (x, v, Brho, energy))
-    pairs = pair_geometry(x, idx, config.box)
-    m_b = jnp.where(pairs.mask, gather(p.m, idx), 0.0)
-    dens = density(
-        config.kernel, p.ndim, pairs.r, p.m, m_b, config.hfact, particles.h,
-        particles.h * (1.0 + config.neighbours.skin), tolerance=config.density_tolerance,
-        max_iterations=config.max_density_iterations,
-    )
+    dens = density_on_list(x, p.m, idx, particles.h, config)[2]
     u = internal_energy(p, dens.rho)
     per = 0.5 * jnp.sum(v**2, -1) + u + 0.5 * dens.rho * jnp.sum(Brho**2, -1)
     return jnp.sum(p.m * per)

@@ -8,9 +8,8 @@ import numpy as np
 
 from . import neighbours as _nb
 from ._config import Config
-from ._pairs import gather, pair_geometry
 from ._state import Box, Particles
-from .density import density
+from .density import density_on_list
 
 __all__ = ["lattice", "make_particles", "solve_density"]
 
@@ -32,11 +31,7 @@ def lattice(box: Box, n_per_axis, *, offset: float = 0.5) -> np.ndarray:
 @eqx.filter_jit
 def _density_pass(capacity, x, m, h, config: Config):
     nl = _nb.build(capacity, x, h, config.box)
-    pairs = pair_geometry(x, nl.idx, config.box)
-    m_b = jnp.where(pairs.mask, gather(m, nl.idx), 0.0)
-    dens = density(config.kernel, config.box.ndim, pairs.r, m, m_b, config.hfact, h,
-                   h * (1.0 + capacity.skin), tolerance=config.density_tolerance,
-                   max_iterations=config.max_density_iterations)
+    _, _, dens = density_on_list(x, m, nl.idx, h, config, skin=capacity.skin)
     return dens, nl.overflow
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ast
+import os
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +13,36 @@ import jspmhd
 
 SHARED_REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference"
 DATA = Path(__file__).resolve().parent / "data"
+NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
+
+
+def execute_notebook(name: str, *, small: bool = True, timeout: int = 900):
+    """Execute ``notebooks/<name>.ipynb`` top to bottom (with JSPMHD_NOTEBOOK_SMALL=1 if
+    ``small``) and return it; skips if nbformat/nbclient are absent."""
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    nb = nbformat.read(NOTEBOOKS / f"{name}.ipynb", as_version=4)
+    old = os.environ.get("JSPMHD_NOTEBOOK_SMALL")
+    if small:
+        os.environ["JSPMHD_NOTEBOOK_SMALL"] = "1"
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    try:
+        nbclient.NotebookClient(nb, timeout=timeout, kernel_name="python3",
+                                resources={"metadata": {"path": str(NOTEBOOKS)}}).execute()
+    finally:
+        if old is None:
+            os.environ.pop("JSPMHD_NOTEBOOK_SMALL", None)
+        else:
+            os.environ["JSPMHD_NOTEBOOK_SMALL"] = old
+    return nb
+
+
+def cell_result(nb, index: int = -1):
+    """The value (``ast.literal_eval`` of its text) that code cell ``index`` returned."""
+    cell = [c for c in nb.cells if c.cell_type == "code"][index]
+    out = [o for o in cell.get("outputs", []) if o.get("output_type") == "execute_result"]
+    assert out, f"code cell {index} returned nothing"
+    return ast.literal_eval(out[0]["data"]["text/plain"])
 
 
 def shared_reference(name: str) -> Path:
@@ -55,3 +87,13 @@ def random_state(ndim, *, n_per_axis=None, periodic=True, seed=0, config_changes
         energy_variable=energy_variable,
     )
     return jspmhd.astype(p, np.float64), cfg
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _fresh_compilation_caches():
+    """Drop JAX's compiled executables after each test module: the default run compiles
+    hundreds of functions in one process, and keeping them all costs memory."""
+    yield
+    import jax
+
+    jax.clear_caches()

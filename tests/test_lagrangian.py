@@ -55,7 +55,9 @@ def _kdk(p, cfg, steps):
 
 
 def _orszag_tang_evolved(n=24, steps=5):
-    p, cfg = jspmhd.problems.orszag_tang(resolution=n)
+    # the paper's scheme (R on, no Borve term): the one the Lagrangian derives and conserves
+    p, cfg = jspmhd.problems.orszag_tang(resolution=n, tensile_eps=0.8, borve_correction=False,
+                                         resistivity_signal="fast")
     return _kdk(p, cfg, steps)
 
 
@@ -120,13 +122,14 @@ def _fresh(p, cfg):
 
 def test_comparison_fails_without_omega(monkeypatch, state):
     p, cfg = state
-    original = jeq.density
+    original = jeq.density_on_list
 
     def no_grad_h(*args, **kwargs):
-        r = original(*args, **kwargs)
-        return DensityResult(h=r.h, rho=r.rho, omega=jnp.ones_like(r.omega), info=r.info)
+        pairs, m_b, r = original(*args, **kwargs)
+        return pairs, m_b, DensityResult(h=r.h, rho=r.rho, omega=jnp.ones_like(r.omega),
+                                         info=r.info)
 
-    monkeypatch.setattr(jeq, "density", no_grad_h)
+    monkeypatch.setattr(jeq, "density_on_list", no_grad_h)
     wrong = _fresh(p, cfg.ideal())
     auto = lagrangian.rates(p, cfg.ideal())
     err = float(jnp.max(jnp.abs(wrong.dvdt - auto["dvdt"])) / jnp.max(jnp.abs(auto["dvdt"])))

@@ -3,37 +3,12 @@ and what they compute is sane."""
 
 from __future__ import annotations
 
-import ast
-import os
-from pathlib import Path
-
-import pytest
-
-nbformat = pytest.importorskip("nbformat")
-nbclient = pytest.importorskip("nbclient")
-
-NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
+from conftest import cell_result, execute_notebook
 
 
 def _execute(name: str) -> dict:
-    """Run notebook ``name`` with JSPMHD_NOTEBOOK_SMALL=1; return its last expression (the
-    ``result`` dict of its final cell)."""
-    nb = nbformat.read(NOTEBOOKS / f"{name}.ipynb", as_version=4)
-    old = os.environ.get("JSPMHD_NOTEBOOK_SMALL")
-    os.environ["JSPMHD_NOTEBOOK_SMALL"] = "1"
-    os.environ.setdefault("MPLBACKEND", "Agg")
-    try:
-        nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
-                                resources={"metadata": {"path": str(NOTEBOOKS)}}).execute()
-    finally:
-        if old is None:
-            os.environ.pop("JSPMHD_NOTEBOOK_SMALL", None)
-        else:
-            os.environ["JSPMHD_NOTEBOOK_SMALL"] = old
-    last = [c for c in nb.cells if c.cell_type == "code"][-1]
-    out = [o for o in last.get("outputs", []) if o.get("output_type") == "execute_result"]
-    assert out, f"{name}: the last cell returned nothing"
-    return ast.literal_eval(out[0]["data"]["text/plain"])
+    """The ``result`` dict of the notebook's final cell, run at reduced size."""
+    return cell_result(execute_notebook(name))
 
 
 def test_brio_wu_notebook():
@@ -54,8 +29,10 @@ def test_blast_wave_notebook():
 
 def test_orszag_tang_notebook():
     result = _execute("orszag_tang")
-    # tensile_energy = "conservative" in the notebook: total energy conserved to time-stepping
-    # error (the "paper" variant lets the work of the tensile term change it by ~6% at 32^2)
-    assert result["energy_error"] < 1e-3
+    # no Borve term, R off: sum m de/dt = 0 pair by pair, and the evolved variable is e, so
+    # the total is conserved to round-off through the whole run
+    assert result["energy_error_conservative"] < 1e-12
+    # the Borve term's work is O(div B): 3.1e-3 at 32^2, 1.1e-3 at 64^2, 1.8e-3 at 128^2
+    assert result["energy_error"] < 1e-2
     assert 0.03 < result["rho_min"] < 0.2
-    assert 0.25 < result["rho_max"] < 0.7  # 32^2: 0.29 (128^2 grid solution: 0.4956)
+    assert 0.25 < result["rho_max"] < 0.7  # 32^2: 0.34 (128^2 grid solution: 0.4956)
