@@ -1,8 +1,12 @@
 """Memory and time of one reverse-mode gradient through a whole 2D run, and seed vs tuned.
 
 The problem is `jspmhd.tune.uniform_field_problem` (a strongly magnetised uniform state,
-beta = 0.5, where the tensile instability appears) on a ``resolution``^2 lattice (64 x 64 =
-4096 particles) for ``steps`` frozen-dt leapfrog steps (500), float64. One gradient
+beta = 0.5, where the tensile instability appears, random velocities 1e-3 of the Alfven
+speed) on a ``resolution``^2 lattice (64 x 64 = 4096 particles) for ``steps`` frozen-dt
+leapfrog steps (500 of 0.4 x the initial stable step), float64. After ~150 steps the
+instabilities saturate: the loss values are then those of a disordered, chaotic state and
+the gradient is dominated by its exponential sensitivity (use the objective's 60-step
+horizon for tuning); this benchmark is about the memory and time of the backward pass. One gradient
 evaluation = the forward run, then the backward pass through every step (each step is
 checkpointed: one state stored per step, the evaluation recomputed).
 
@@ -39,6 +43,11 @@ def main(argv=None):
     ap.add_argument("--resolution", type=int, default=64)
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--beta", type=float, default=0.5)
+    ap.add_argument("--velocity", type=float, default=1e-3,
+                    help="initial random velocity (units of the Alfven speed)")
+    ap.add_argument("--dt-factor", type=float, default=0.4,
+                    help="frozen dt = this x the initial stable step (0.4: 500 steps reach the "
+                         "saturated, violent phase of the instabilities, which needs it)")
     ap.add_argument("--tuned", type=str, default=None,
                     help="eps,n of the tuned correction (default tune.TUNED_PARAMS)")
     ap.add_argument("--fast-compile", action="store_true",
@@ -52,7 +61,8 @@ def main(argv=None):
         tuned = dict(tune.TUNED_PARAMS)
 
     t0 = time.perf_counter()
-    prob = tune.uniform_field_problem(args.resolution, n_steps=args.steps, beta=args.beta)
+    prob = tune.uniform_field_problem(args.resolution, n_steps=args.steps, beta=args.beta,
+                                      velocity=args.velocity, dt_factor=args.dt_factor)
     setup_s = time.perf_counter() - t0
     obj = tune.Objective(prob)
     print(f"problem            uniform field {args.resolution}^2 = {prob.particles.n} "
@@ -86,16 +96,20 @@ def main(argv=None):
     print(f"peak RSS (MiB)     {_rss_mb():.0f} after one gradient evaluation")
     print(f"gradient (s)       {run_s:.1f} ({1e3 * run_s / prob.n_steps:.0f} ms per step, "
           f"forward + backward)")
+    sep = float(parts[prob.name + "/min_separation"])
     print(f"seed  (eps, n) = ({seed['tensile_eps']:g}, {seed['tensile_n']:g}): loss "
           f"{float(total):.5f}, d/d eps {float(grads['tensile_eps']):+.4g}, d/d n "
-          f"{float(grads['tensile_n']):+.4g}, min r/h {float(parts[prob.name + '/min_separation']):.3f}, "
+          f"{float(grads['tensile_n']):+.4g}, min r/h {sep:.3f}, "
           f"dt ratio {float(info.dt_ratio):.2f}, valid {bool(info.valid)}")
+    if not bool(info.positive_u):
+        print("                   (u < 0 at some step of this run: the equation of state's sound "
+              "speed sqrt(max(u, 0)) has an infinite derivative at 0, so the gradient is NaN)")
 
     total_t, parts_t, infos_t = tune.value(obj, tuned, compiler_options=opts)
     print(f"tuned (eps, n) = ({tuned['tensile_eps']:.3g}, {tuned['tensile_n']:.3g}): loss "
           f"{float(total_t):.5f}, min r/h {float(parts_t[prob.name + '/min_separation']):.3f}, "
           f"dt ratio {float(infos_t[prob.name].dt_ratio):.2f}, valid "
-          f"{bool(infos_t[prob.name].valid)}")
+          f"{bool(infos_t[prob.name].valid)} (u >= 0: {bool(infos_t[prob.name].positive_u)})")
     off = {"tensile_eps": 0.0, "tensile_n": 5.0}
     total_0, parts_0, _ = tune.value(obj, off, compiler_options=opts)
     print(f"no fix (eps = 0):  loss {float(total_0):.5f}, min r/h "

@@ -214,7 +214,7 @@ def main(argv=None):
         final, info = tune.final_state(long, params, compiler_options=opts)
         long_sep[label] = (float(tune.min_separation(final, long.config)),
                            float(tune.clumping(final, long.config, long.reference)),
-                           bool(info.valid))
+                           bool(info.finite), bool(info.positive_u))
 
     seed_parts, best_parts = fit.parts[0], fit.parts[fit.losses.index(fit.best_loss)]
     print("SUMMARY")
@@ -226,7 +226,7 @@ def main(argv=None):
     print(f"  min r/h after the objective's {uniform.n_steps} steps: eps = 0 {sep[0.0][0]:.3f}, "
           f"seed {sep[0.8][0]:.3f}, tuned {best_parts['uniform_field/min_separation']:.3f}")
     print(f"  long run ({long.particles.n} particles, {long.n_steps} steps, t = {long.t_end:.2f}): "
-          + "; ".join(f"{k}: min r/h {v[0]:.3f}, C {v[1]:.3f}, valid {v[2]}"
+          + "; ".join(f"{k}: min r/h {v[0]:.3f}, C {v[1]:.3f}, finite {v[2]}, u >= 0 {v[3]}"
                       for k, v in long_sep.items()))
     print(f"  figures in {args.out}/, total {time.perf_counter() - t_start:.0f} s")
 

@@ -45,10 +45,9 @@ per-step diagnostics make its forward compile ~2.5x and its gradient compile ~1.
 Both give the same states (``tests/test_tune.py::test_evolve_matches_simulate``).
 
 Checks: the engine's density solve raises (``eqx.error_if``) if the smoothing-length
-iteration does not converge. Inside the tuning functions that check is traced as the
-identity, so that one diverging parameter value does not abort a whole landscape or fit;
-`RunInfo` reports convergence, neighbour overflow, finiteness and the time-step margin of
-every run instead.
+iteration does not converge. The tuning runs use ``Config(checks="off")``, so that one
+diverging parameter value does not abort a whole landscape or fit; `RunInfo` reports
+convergence, neighbour overflow, finiteness and the time-step margin of every run instead.
 
 Batches: `loss_landscape` evaluates the loss on a grid of (eps, n) values in one compiled
 call (``jax.vmap``, or ``jax.lax.map`` in vmapped chunks of ``batch_size`` to bound memory).
@@ -65,7 +64,6 @@ execution) are passed to ``jax.jit`` for small runs such as the tests.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import math
@@ -86,6 +84,8 @@ from .integrate import AbstractIntegrator, Rates, get_integrator
 
 __all__ = [
     "DEFAULT_PARAMS",
+    "TUNED_PARAMS",
+    "PAPER_SCHEME",
     "DEFAULT_BOUNDS",
     "DEFAULT_WEIGHTS",
     "FAST_COMPILE",
@@ -112,10 +112,18 @@ __all__ = [
     "loss_landscape",
     "fit",
     "final_state",
+    "check",
 ]
 
 #: the seed's tensile correction (Price & Monaghan: "typically eps ~ 0.8, n ~ 5")
 DEFAULT_PARAMS = {"tensile_eps": 0.8, "tensile_n": 5.0}
+#: the result of ``examples/tune_tensile.py`` (default objective, "small" scale, 40 Adam
+#: steps from the seed; combined loss 1.084 vs 10.19 at the seed)
+TUNED_PARAMS = {"tensile_eps": 0.0375, "tensile_n": 9.86}
+#: the scheme whose correction is tuned: the paper's force (no Borve subtraction, which cures
+#: the instability by itself and makes R unnecessary) and resistive signal speed. The tuning
+#: problems apply it unless their keyword arguments say otherwise.
+PAPER_SCHEME = {"borve_correction": False, "resistivity_signal": "fast"}
 #: bounds kept by `fit`: eps >= 0, n >= 1 (None: unbounded on that side)
 DEFAULT_BOUNDS = {"tensile_eps": (0.0, None), "tensile_n": (1.0, None)}
 #: weights of `default_objective` (see its docstring for the scales behind them)
@@ -206,18 +214,23 @@ class RunInfo(eqx.Module):
         converged: True if every smoothing-length solve converged (inside the tuning
             functions the engine's convergence check does not raise, so that one diverging
             parameter value does not abort a landscape or a fit; it is reported here).
+        positive_u: True if the internal energy stayed >= 0 at every evaluation (with the
+            total-energy variable a violent run can drive u < 0; the equation of state then
+            clamps the sound speed at 0, whose square root has an infinite derivative there,
+            so the reverse-mode gradient of such a run is NaN).
     """
 
     overflow: Array
     finite: Array
     dt_ratio: Array
     converged: Array
+    positive_u: Array
 
     @property
     def valid(self) -> Array:
-        """No overflow, finite, every density solve converged."""
-        return ~self.overflow.astype(bool) & self.finite.astype(bool) & self.converged.astype(
-            bool)
+        """No overflow, finite, every density solve converged, u >= 0 throughout."""
+        return (~self.overflow.astype(bool) & self.finite.astype(bool)
+                & self.converged.astype(bool) & self.positive_u.astype(bool))
 
 
 def _zero_rates(particles: Particles) -> Rates:
@@ -265,15 +278,16 @@ def evolve(
         p, r, deriv = integrator.step(p, r, h, config)
         ratio = jnp.where(h > 0, deriv.dt / jnp.where(h > 0, h, 1.0), jnp.inf)
         converged = deriv.density_info[1] <= config.density_tolerance
-        return (p, r), (deriv.overflow, ratio, converged)
+        positive = jnp.all(jnp.where(p.fixed, 0.0, deriv.u) >= 0)
+        return (p, r), (deriv.overflow, ratio, converged, positive)
 
-    (final, _), (overflow, ratio, converged) = jax.lax.scan(
+    (final, _), (overflow, ratio, converged, positive) = jax.lax.scan(
         body, (particles, _zero_rates(particles)), steps)
     finite = jnp.all(jnp.isfinite(final.x)) & jnp.all(jnp.isfinite(final.v)) & jnp.all(
         jnp.isfinite(final.energy))
     info = RunInfo(overflow=jnp.any(overflow), finite=finite,
                    dt_ratio=jax.lax.stop_gradient(jnp.min(ratio)),
-                   converged=jnp.all(converged))
+                   converged=jnp.all(converged), positive_u=jnp.all(positive))
     return final, info
 
 
@@ -374,9 +388,13 @@ class Problem(eqx.Module):
     def t_end(self) -> float:
         return float(self.dt) * self.n_steps
 
+    def run_config(self, params: Mapping[str, Array] | None = None) -> Config:
+        """The config of a run: ``params`` applied, runtime checks off (see `RunInfo`)."""
+        return dataclasses.replace(apply_params(self.config, params or {}), checks="off")
+
     def run(self, params: Mapping[str, Array] | None = None) -> tuple[Particles, RunInfo]:
         """The final state and `RunInfo` with ``params`` applied to the config."""
-        config = apply_params(self.config, params or {})
+        config = self.run_config(params)
         return evolve(self.particles, config, self.dt, self.n_steps)
 
     def measure(self, final: Particles, config: Config) -> tuple[Array, dict[str, Array]]:
@@ -386,7 +404,7 @@ class Problem(eqx.Module):
     def loss(self, params: Mapping[str, Array] | None = None):
         """(loss, parts, `RunInfo`) of a run with ``params``; the loss is NaN if the final
         state is not finite."""
-        config = apply_params(self.config, params or {})
+        config = self.run_config(params)
         final, info = evolve(self.particles, config, self.dt, self.n_steps)
         value, parts = self.measure(final, config)
         value = jnp.where(info.finite, value, jnp.nan)  # a diverged run has no loss
@@ -567,7 +585,7 @@ def brio_wu_problem(
     from .exact import mhd_riemann
     from .problems.brio_wu import BRIO_WU_GAMMA, BRIO_WU_LEFT, BRIO_WU_RIGHT, brio_wu
 
-    particles, config = brio_wu(resolution, **setup_kwargs)
+    particles, config = brio_wu(resolution, **{**PAPER_SCHEME, **setup_kwargs})
     config = _with_headroom(particles, config, capacity_multiplier, 1.0)
     dt, n = _frozen_dt(particles, config, dt_factor, t_end=t_end, n_steps=n_steps, dt=dt)
     xs = np.linspace(-0.5, 0.5, int(table_points))
@@ -640,8 +658,7 @@ def uniform_field_problem(
         raise ValueError(f"beta: must be > 0, got {beta}")
     box = Box([0.0] * ndim, [1.0] * ndim, periodic=True)
     config = Config(box=box) if config is None else config.replace(box=box)
-    if config_changes:
-        config = config.replace(**config_changes)
+    config = config.replace(**{**PAPER_SCHEME, **config_changes})
     x = lattice(box, resolution)
     n = len(x)
     rng = np.random.default_rng(seed)
@@ -673,7 +690,8 @@ def blast_wave_problem(
     search radius wide, so that h may grow that much in the rarefied interior."""
     from .problems.blast_wave import blast_wave
 
-    particles, config = blast_wave(resolution, smoothing=smoothing, **setup_kwargs)
+    particles, config = blast_wave(resolution, smoothing=smoothing,
+                                   **{**PAPER_SCHEME, **setup_kwargs})
     config = _with_headroom(particles, config, capacity_multiplier, cell_margin)
     return _clumping_problem(particles, config, dt_factor, t_end, n_steps, "blast_wave", 0.0,
                              dt)
@@ -712,7 +730,7 @@ def linear_wave_problem(
 
     particles, config = linear_wave(kind, ndim=ndim, resolution=resolution,
                                     amplitude=amplitude, B0=B0, P0=P0, gamma=gamma,
-                                    **setup_kwargs)
+                                    **{**PAPER_SCHEME, **setup_kwargs})
     config = _with_headroom(particles, config, capacity_multiplier, 1.5)
     if ndim == 1:
         theta = 0.0
@@ -800,10 +818,13 @@ def default_objective(scale: str = "small", *, weights: Mapping[str, float] | No
 
     ``weights`` default to `DEFAULT_WEIGHTS` = {brio_wu: 10, uniform_field: 1,
     linear_wave: 1}. Scales behind them (small scale): the Brio-Wu mean L1 error (over rho,
-    P, vx, vy, By) is 0.065-0.12 for eps in [0.1, 0.8] (x 10: 0.65-1.2); the clumping growth
-    0.4 (a nearly stable lattice) to 3-7 decades (paired); the wave's squared error 0.03
-    (eps ~ 0.05) to 7 (eps = 0.8: the wave lags by 2.7 rad after one period). The factor 10
-    puts the shock-tube accuracy on the same footing as the other two.
+    P, vx, vy, By) is 0.065 (eps ~ 0.1) to 0.12 (eps = 0.8) (x 10: 0.65-1.2); the clumping
+    growth 0.4 decades (eps ~ 0.05-0.1: a nearly stable lattice) to 2.5 (eps = 0: paired,
+    min r/h = 0.05) and 2.0 (the seed: disordered by the correction's own instability); the
+    wave's squared error 0.02-0.03 (eps ~ 0.04) to 7 (eps = 0.8: the wave lags by 2.7 rad
+    after one period) and 5 at eps = 0 (the background pairs up). The factor 10 puts the
+    shock-tube accuracy on the same footing as the other two. Landscape and fit: see
+    ``examples/tune_tensile.py`` (minimum near eps = 0.04, n ~ 10: loss 1.08, seed 10.2).
 
     Args:
         scale: "tiny" (tests and the notebook's small mode: seconds per evaluation),
@@ -836,35 +857,6 @@ def default_objective(scale: str = "small", *, weights: Mapping[str, float] | No
 
 # ---------------------------------------------------------------------------------------
 # compiled evaluation (cached on the objective's structure)
-
-
-@contextlib.contextmanager
-def _errors_off():
-    """Trace with equinox's runtime checks (``eqx.error_if``) turned into the identity.
-
-    The engine's density solve raises when the smoothing-length iteration does not converge;
-    inside a vmapped landscape or a fit one diverging parameter value would abort the whole
-    call, so the tuning functions trace without the check and report it per run in
-    `RunInfo.converged` instead. (equinox has no public switch for this other than the
-    ``on_error`` argument at the call site; a static ``Config`` option passed there would
-    replace this patch.)
-    """
-    try:
-        import equinox._errors as _eqx_errors
-
-        original = _eqx_errors.branched_error_if_impl_jit
-    except (ImportError, AttributeError):  # pragma: no cover - another equinox layout
-        yield
-        return
-
-    def identity(x, pred, index, msgs, *, on_error="default"):
-        return x
-
-    _eqx_errors.branched_error_if_impl_jit = identity
-    try:
-        yield
-    finally:
-        _eqx_errors.branched_error_if_impl_jit = original
 
 
 def _split(tree):
@@ -926,8 +918,7 @@ def value(objective, params=None, *, compiler_options=None):
     obj = _objective(objective)
     dynamic, static = _split(obj)
     fn = _compiled("value", _hashable_options(compiler_options))
-    with _errors_off():
-        return fn(dynamic, static, _as_params(params))
+    return fn(dynamic, static, _as_params(params))
 
 
 def value_and_grad(objective, params=None, *, compiler_options=None):
@@ -936,8 +927,7 @@ def value_and_grad(objective, params=None, *, compiler_options=None):
     obj = _objective(objective)
     dynamic, static = _split(obj)
     fn = _compiled("grad", _hashable_options(compiler_options))
-    with _errors_off():
-        return fn(dynamic, static, _as_params(params))
+    return fn(dynamic, static, _as_params(params))
 
 
 def finite_difference(objective, params=None, *, step: float | Mapping[str, float] = 1e-4,
@@ -985,14 +975,13 @@ def loss_landscape(eps_values, n_values, objective, *, fixed: Mapping | None = N
         params[k] = jnp.full(E.size, float(v))
     dynamic, static = _split(obj)
     fn = _compiled("landscape", _hashable_options(compiler_options))
-    with _errors_off():
-        total, parts, infos = fn(dynamic, static, params,
-                                 None if batch_size is None else int(batch_size))
+    total, parts, infos = fn(dynamic, static, params,
+                             None if batch_size is None else int(batch_size))
     shape = E.shape
     out = {"eps": e, "n": n, "total": np.asarray(total).reshape(shape)}
     out.update({k: np.asarray(v).reshape(shape) for k, v in parts.items()})
     for name, info in infos.items():
-        for f in ("dt_ratio", "overflow", "finite", "converged"):
+        for f in ("dt_ratio", "overflow", "finite", "converged", "positive_u"):
             out[f"{name}/{f}"] = np.asarray(getattr(info, f)).reshape(shape)
     return out
 
@@ -1133,8 +1122,7 @@ def final_state(problem: Problem, params=None, *, compiler_options=None
     problem's own config), compiled once per problem structure."""
     dynamic, static = _split(problem)
     fn = _compiled("final", _hashable_options(compiler_options))
-    with _errors_off():
-        return fn(dynamic, static, _as_params(params or {}))
+    return fn(dynamic, static, _as_params(params or {}))
 
 
 def check(problem: Problem) -> None:

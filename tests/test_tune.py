@@ -13,12 +13,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
-from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import cell_result, execute_notebook
 
 import jspmhd
 from jspmhd import tune
@@ -169,32 +168,20 @@ def test_evolve_matches_simulate(brio_wu):
     from jspmhd.simulate import simulate
 
     final, info = tune.final_state(brio_wu, SEED)
-    ref = simulate(brio_wu.particles, brio_wu.config, brio_wu.t_end, n_steps=brio_wu.n_steps)
+    config = tune.apply_params(brio_wu.config, SEED)
+    ref = simulate(brio_wu.particles, config, brio_wu.t_end, n_steps=brio_wu.n_steps)
     assert not bool(ref.overflow) and not bool(info.overflow)
     for field in ("x", "v", "Brho", "energy", "rho", "h"):
         np.testing.assert_allclose(getattr(final, field), getattr(ref.particles, field),
                                    rtol=1e-10, atol=1e-12)
 
 
-NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "tune_tensile.ipynb"
-
-
 def test_tuning_notebook_runs():
-    nbformat = pytest.importorskip("nbformat")
-    nbclient = pytest.importorskip("nbclient")
+    """The notebook executes top to bottom at reduced size (JSPMHD_NOTEBOOK_SMALL=1, ~2 min)."""
     pytest.importorskip("optax")
     pytest.importorskip("matplotlib")
-    nb = nbformat.read(NOTEBOOK, as_version=4)
-    old = os.environ.get("JSPMHD_NOTEBOOK_SMALL")
-    os.environ["JSPMHD_NOTEBOOK_SMALL"] = "1"
-    try:
-        nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
-                                resources={"metadata": {"path": str(NOTEBOOK.parent)}}).execute()
-    finally:
-        if old is None:
-            os.environ.pop("JSPMHD_NOTEBOOK_SMALL", None)
-        else:
-            os.environ["JSPMHD_NOTEBOOK_SMALL"] = old
-    text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
-                   for o in c.get("outputs", []) if o.get("output_type") == "stream")
-    assert "SUMMARY" in text
+    result = cell_result(execute_notebook("tune_tensile"))
+    assert result["landscape_finite"]
+    assert result["tuned_loss"] < result["seed_loss"]
+    assert result["tuned_eps"] >= 0.0 and result["tuned_n"] >= 1.0
+    assert result["min_sep_off"] < result["min_sep_seed"]  # eps = 0 pairs up
