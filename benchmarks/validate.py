@@ -14,7 +14,10 @@ Sections:
   blast-wave    closest neighbour pair / h (target > 0.2) and the density-peak radius along and
                 across the field (grid solution 0.299 and 0.314; target within 1.5%).
   orszag-tang   relative total-energy error at t = 0.5 (target <= 1e-3) and the density extrema
-                (grid solution rho in [0.0845, 0.4956]).
+                (grid solution rho in [0.0845, 0.4956]); the density L1 against the grid
+                solution needs that solution, which is not shipped.
+The 2D problems run with `jspmhd.problems.MHD_DEFAULTS` (Borve correction, shear resistive
+signal, R off) unless --paper-scheme is given (eps = 0.8, n = 5, no Borve term).
 """
 
 from __future__ import annotations
@@ -106,10 +109,15 @@ def linear_wave_section(quick):
             prev = err
 
 
+PAPER_SCHEME = {"tensile_eps": 0.8, "tensile_n": 5.0, "borve_correction": False,
+                "resistivity_signal": "fast"}
+SCHEME: dict = {}
+
+
 def blast_wave_section(quick):
     n = 50 if quick else 100
     start = time.perf_counter()
-    p, c = blast_wave(n)
+    p, c = blast_wave(n, **SCHEME)
     final, diag = _run(p, c, 0.02)
     wall = time.perf_counter() - start
     pair = closest_pair(final, c)
@@ -121,23 +129,28 @@ def blast_wave_section(quick):
             f"{ref} +- 1.5%", abs(off) <= 0.015)
     dE = energy_error(diag)
     row("blast-wave", "relative total-energy error", f"{dE:.2e}")
-    row("blast-wave", "steps / wall time", f"{len(diag['time']) - 1} / {wall:.0f} s")
+    row("blast-wave", "steps / wall time", f"{len(diag['time']) - 1} / {wall:.0f} s",
+        "ndspmhd 152 / 9.3 s")
 
 
 def orszag_tang_section(quick, tensile_energy):
     n = 64 if quick else 128
     start = time.perf_counter()
-    changes = {} if tensile_energy is None else {"tensile_energy": tensile_energy}
+    changes = dict(SCHEME)
+    if tensile_energy is not None:
+        changes["tensile_energy"] = tensile_energy
     p, c = orszag_tang(n, **changes)
     final, diag = _run(p, c, 0.5)
     wall = time.perf_counter() - start
     dE = energy_error(diag)
-    label = f"({n}^2, tensile_energy={c.tensile_energy})"
+    label = f"({n}^2, {'paper scheme' if SCHEME else 'Borve'}, {c.tensile_energy})"
     row("orszag-tang", f"total-energy error {label}", f"{dE:.2e}", "<= 1e-3", dE <= 1e-3)
     rho = np.asarray(final.rho)
     row("orszag-tang", "rho min", f"{rho.min():.4f}", "grid 0.0845")
     row("orszag-tang", "rho max", f"{rho.max():.4f}", "grid 0.4956")
-    row("orszag-tang", "steps / wall time", f"{len(diag['time']) - 1} / {wall:.0f} s")
+    row("orszag-tang", "closest pair / h", f"{closest_pair(final, c):.3f}")
+    row("orszag-tang", "steps / wall time", f"{len(diag['time']) - 1} / {wall:.0f} s",
+        "ndspmhd 480 / 26 s")
 
 
 SECTIONS = ("brio-wu", "linear-waves", "blast-wave", "orszag-tang")
@@ -150,7 +163,11 @@ def main(argv=None):
                     help=f"comma-separated sections ({', '.join(SECTIONS)})")
     ap.add_argument("--ot-tensile-energy", default=None, choices=("paper", "conservative"),
                     help="tensile_energy of the Orszag-Tang run (default: the config default)")
+    ap.add_argument("--paper-scheme", action="store_true",
+                    help="2D problems with the paper's R (eps 0.8, n 5) and no Borve term")
     args = ap.parse_args(argv)
+    if args.paper_scheme:
+        SCHEME.update(PAPER_SCHEME)
     only = [s.strip() for s in args.only.split(",") if s.strip()]
     unknown = set(only) - set(SECTIONS)
     if unknown:

@@ -450,7 +450,8 @@ def _restart_carry(integrator, particles, config, rates, t, step, div_B) -> _Car
     )
 
 
-def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier: float):
+def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier: float,
+                  start_t: float = 0.0):
     """A config with bigger neighbour buffers, sized for the state of ``carry`` (or
     ``fallback`` if that is not finite) and for the list statistics seen while it overflowed
     (never smaller than before). Returns (config, new capacity)."""
@@ -462,6 +463,13 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
     x, h = jnp.asarray(p.x), jnp.asarray(p.h)
     stats = {k: float(v) for k, v in carry.nb_stats.items()}
     seen_radius = stats.get("max_radius", 0.0)
+    periodic_sizes = [float(s) for s, per in zip(np.asarray(box.size), box.periodic) if per]
+    if periodic_sizes and 2.0 * seen_radius > min(periodic_sizes):
+        raise RuntimeError(
+            f"simulation: a smoothing length grew until its search radius ({seen_radius:.3g}) "
+            f"exceeds half the periodic box ({min(periodic_sizes):.3g}) between t = "
+            f"{float(start_t):.6g} and t = {float(carry.t):.6g}; the flow "
+            "has run away (check u >= 0, or try a smaller courant number)")
     widths = np.asarray(box.size, dtype=float) / np.asarray(cap.cells_per_axis, dtype=float)
     if any(c > 1 and seen_radius * (1 + 1e-6) >= w for c, w in zip(cap.cells_per_axis, widths)):
         # h outgrew the cells: a coarser grid, sized afresh
@@ -480,12 +488,21 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
             changes["stencil_capacity"] = max(
                 new.stencil_capacity, math.ceil(multiplier * stats.get("max_candidates", 0)))
     new = dataclasses.replace(new, **changes)
+    n = x.shape[0]
     if new == cap:  # nothing visible to grow: grow everything
         grow = {"max_neighbours": math.ceil(multiplier * cap.max_neighbours),
                 "cell_capacity": math.ceil(multiplier * cap.cell_capacity)}
         if getattr(cap, "stencil_capacity", None) is not None:
             grow["stencil_capacity"] = math.ceil(multiplier * cap.stencil_capacity)
         new = dataclasses.replace(cap, **grow)
+    # no buffer needs more slots than there are particles
+    limits = {"max_neighbours": max(n - 1, 1), "cell_capacity": n, "stencil_capacity": n}
+    new = dataclasses.replace(new, **{
+        k: min(getattr(new, k), v) for k, v in limits.items() if getattr(new, k) is not None})
+    if new == cap:
+        raise RuntimeError(
+            "neighbours: the list overflows with every buffer at its largest (N particles); "
+            f"the flow has run away by t = {float(carry.t):.6g}")
     return _with_capacity(config, new), new
 
 
@@ -645,7 +662,8 @@ def run(
                     if not bool(new.overflow):
                         break
                     config, cap = _grown_config(config, new, start.particles,
-                                                capacity_multiplier * 1.5**attempt)
+                                                capacity_multiplier * 1.5**attempt,
+                                                float(start.t))
                     say(f"neighbours: list overflowed in steps {int(start.step) + 1}-"
                         f"{int(new.step)} (t = {float(start.t):.6g} to {float(new.t):.6g}); "
                         f"re-allocated ({_describe(cap)}) and re-running the chunk")
@@ -657,8 +675,9 @@ def run(
                 t_now = float(new.t)
                 if not (np.isfinite(t_now) and np.isfinite(float(new.row["total_energy"]))):
                     raise FloatingPointError(
-                        f"simulation: non-finite state after step {int(new.step)} (t = "
-                        f"{float(start.t):.6g}); try a smaller courant number"
+                        f"simulation: non-finite state in steps {int(start.step) + 1}-"
+                        f"{int(new.step)} (after t = {float(start.t):.6g}); try a smaller "
+                        "courant number"
                     )
                 if int(new.step) == int(start.step):
                     raise RuntimeError(f"simulation: no progress at t = {t_now:.6g}")

@@ -21,6 +21,7 @@ from jspmhd.problems import (
     shock_tube,
 )
 from jspmhd.problems.shock_tube import lattice_density_factor, parse_state
+from jspmhd.simulate import simulate
 
 # small sizes shared by several tests (one compilation per particle count)
 BW_RES = 200.0
@@ -118,13 +119,6 @@ def test_shock_tube_rejects_bad_states():
         parse_state({"rho": 1, "P": 1, "pressure": 2})
 
 
-def test_optional_changes_keeps_only_known_fields():
-    from jspmhd.problems.shock_tube import optional_changes
-
-    config = jspmhd.Config(box=jspmhd.Box([0.0], [1.0]))
-    assert optional_changes(config, hfact=1.3, no_such_option=True) == {"hfact": 1.3}
-
-
 def test_lattice_density_factor():
     from jspmhd.kernels import CubicSpline
 
@@ -217,3 +211,21 @@ def test_field_loop():
 def test_orszag_tang_registered_setup_still_works():
     p, c = get_problem("orszag-tang").setup(16)
     assert p.n == 256 and isinstance(c, jspmhd.Config)
+
+
+def test_shock_tube_inflow_keeps_a_uniform_stream_uniform():
+    """A uniform state streaming at vx = 1 through the tube: the fixed inflow layer drifts in
+    (Config.drift_fixed), so no gap opens and the density of the free particles stays 1."""
+    state = (1.0, 1.0, 1.0, 0.0, 0.0, 0.5, 0.3, 0.0)
+    p, cfg = shock_tube(state, state, gamma=5 / 3, resolution=100, inflow_time=0.2)
+    assert cfg.drift_fixed and cfg.borve_correction
+    res = simulate(p, cfg, 0.2)
+    assert bool(res.complete) and not bool(res.overflow)
+    q = res.particles
+    inside = np.abs(np.asarray(q.x[:, 0])) < 0.45
+    assert np.sum(inside) > 80
+    np.testing.assert_allclose(np.asarray(q.rho)[inside], 1.0, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(q.v)[inside, 0], 1.0, atol=2e-3)
+    # without drifting the fixed particles the inflow end starves
+    still = simulate(p, cfg.replace(drift_fixed=False), 0.2).particles
+    assert float(np.min(np.asarray(still.rho)[inside])) < 0.9

@@ -1,6 +1,13 @@
 """Initial-value problems: each ``setup(resolution, ...) -> (particles, config)``."""
 
-from ._registry import PROBLEMS, ProblemSpec, get_problem, register_problem
+from ._registry import (
+    MHD_DEFAULTS,
+    PROBLEMS,
+    ProblemSpec,
+    default_config,
+    get_problem,
+    register_problem,
+)
 from .blast_wave import blast_wave
 from .brio_wu import brio_wu
 from .field_loop import field_loop
@@ -10,7 +17,9 @@ from .rotor import rotor
 from .shock_tube import shock_tube
 
 __all__ = [
+    "MHD_DEFAULTS",
     "PROBLEMS",
+    "default_config",
     "ProblemSpec",
     "get_problem",
     "register_problem",

@@ -6,7 +6,24 @@ import dataclasses
 import inspect
 from collections.abc import Callable
 
-__all__ = ["ProblemSpec", "PROBLEMS", "register_problem", "get_problem"]
+__all__ = ["ProblemSpec", "PROBLEMS", "register_problem", "get_problem", "MHD_DEFAULTS",
+           "default_config"]
+
+#: The scheme the problems run by default where no ``config`` is passed: the Borve
+#: correction in place of the paper's R (it cures the tensile instability at every beta; on
+#: Brio-Wu, the linear waves, the blast wave and Orszag-Tang it is measured better than
+#: eps = 0.8, n = 5, see ``benchmarks/validate.py``) and the shear resistive signal speed.
+#: Pass ``config=Config(box=...)`` (or these keys as ``config_changes``) for the paper's.
+MHD_DEFAULTS = {"borve_correction": True, "resistivity_signal": "shear", "tensile_eps": 0.0}
+
+
+def default_config(box, config=None, **changes):
+    """``config`` with ``box`` (if given), else ``Config(box, **MHD_DEFAULTS)``; then
+    ``changes`` applied (``Config.replace``)."""
+    from .._config import Config
+
+    base = Config(box=box, **MHD_DEFAULTS) if config is None else config.replace(box=box)
+    return base.replace(**changes) if changes else base
 
 
 @dataclasses.dataclass(frozen=True)

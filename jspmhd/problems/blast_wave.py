@@ -7,7 +7,7 @@ import numpy as np
 from .._config import Config
 from .._state import Box
 from ..setup import lattice, make_particles
-from ._registry import register_problem
+from ._registry import default_config, register_problem
 
 __all__ = ["blast_wave"]
 
@@ -40,14 +40,14 @@ def blast_wave(
         radius, p_in, p_out, rho0, B0, gamma: the problem's parameters.
         smoothing: width (in particle spacings) of a tanh smoothing of the pressure jump
             (0: sharp, as in the paper).
-        config: base `Config` (default: the seed defaults, total energy equation);
+        config: base `Config` (default: `MHD_DEFAULTS` on the seed defaults, total energy
+            equation);
             **config_changes: passed to ``Config.replace``.
 
     Returns: (particles, config).
     """
     box = Box([-0.5, -0.5], [0.5, 0.5], periodic=True)
-    config = Config(box=box) if config is None else config.replace(box=box)
-    config = config.replace(gamma=gamma, **config_changes)
+    config = default_config(box, config, gamma=gamma, **config_changes)
     x = lattice(box, resolution)
     n = x.shape[0]
     r = np.sqrt(np.sum(x**2, axis=-1))

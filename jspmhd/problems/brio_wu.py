@@ -9,7 +9,7 @@ from .._config import Config
 from .._state import Box
 from ..switches import Constant, MorrisMonaghan
 from ._registry import register_problem
-from .shock_tube import optional_changes, shock_tube
+from .shock_tube import shock_tube
 
 __all__ = ["brio_wu", "BRIO_WU_LEFT", "BRIO_WU_RIGHT", "BRIO_WU_GAMMA", "BRIO_WU_RESOLUTION"]
 
@@ -44,9 +44,9 @@ def brio_wu(
     Dissipation as in ndspmhd's Brio-Wu input (mshk1.in): viscosity switch with
     alpha in [0.1, 2] (ndspmhd's iavlim=2 lets alpha reach 2), fixed alpha_B = 1 and
     alpha_u = 1 (no switches); tensile correction off (see `shock_tube`); total energy
-    equation. Where the engine has them, ``borve_correction = True`` (see `shock_tube`) and
-    ``resistivity_signal = "shear"`` (resistive signal speed |v_ab x r_ab| as in Phantom;
-    ndspmhd uses (v_A,a + v_A,b)/2) are set. All of it can be changed through
+    equation; ``borve_correction = True`` (see `shock_tube`) and ``resistivity_signal =
+    "shear"`` (resistive signal speed |v_ab x r_hat| as in Phantom; ndspmhd uses the fast
+    speed). All of it can be changed through
     ``config``/``**config_changes``.
 
     Args:
@@ -60,9 +60,8 @@ def brio_wu(
         config = Config(
             box=Box([-0.5], [0.5], periodic=False), tensile_eps=0.0,
             viscosity=MorrisMonaghan(alpha_min=0.1, alpha_max=2.0),
-            resistivity=Constant(1.0), conductivity=Constant(1.0),
+            resistivity=Constant(1.0), conductivity=Constant(1.0), resistivity_signal="shear",
         )
-        config = config.replace(**optional_changes(config, resistivity_signal="shear"))
     particles, config = shock_tube(
         BRIO_WU_LEFT, BRIO_WU_RIGHT, gamma=BRIO_WU_GAMMA, x_range=x_range,
         resolution=resolution, x0=0.0, smoothing=smoothing, boundary_width=boundary_width,

@@ -7,7 +7,7 @@ import numpy as np
 from .._config import Config
 from .._state import Box
 from ..setup import lattice, make_particles
-from ._registry import register_problem
+from ._registry import default_config, register_problem
 
 __all__ = ["field_loop", "field_loop_B"]
 
@@ -64,7 +64,8 @@ def field_loop(
         amplitude, radius, velocity, vz, rho0, P0, gamma: the problem's parameters.
         unit_box: use [-0.5, 0.5]^2 (the loop then returns at t = 1 for v = (1, 1) and at
             t = 1 along x for v = (2, 1)).
-        config: base `Config`; **config_changes: passed to ``Config.replace``.
+        config: base `Config` (default: `MHD_DEFAULTS` on the seed defaults);
+            **config_changes: passed to ``Config.replace``.
 
     Returns: (particles, config).
     """
@@ -74,8 +75,7 @@ def field_loop(
     else:
         box = Box([-1.0, -0.5], [1.0, 0.5], periodic=True)
         n_axes = (2 * resolution, resolution)
-    config = Config(box=box) if config is None else config.replace(box=box)
-    config = config.replace(gamma=gamma, **config_changes)
+    config = default_config(box, config, gamma=gamma, **config_changes)
     x = lattice(box, n_axes)
     n = x.shape[0]
     m = np.full(n, rho0 * float(box.volume) / n)

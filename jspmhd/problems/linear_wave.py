@@ -13,10 +13,10 @@ Stability: without dissipation (``Config.ideal()``) the engine's conservative SP
 unstable for this background (beta = 2 P0/B0^2 = 0.37): a static grid-scale mode (mostly vy, vz
 and x, wavelength ~3.5 spacings) grows from round-off at a rate of about 0.5 N per unit time
 (N particles per wavelength; both energy variables), so ideal runs over one period stay clean
-only for N T <~ 35 (fast: N <= 64, Alfven: N <= 32, slow: N <= 16). Where the engine has the
-``borve_correction`` option (subtract B (div B) from the force, Borve et al. 2001) it is switched
-on unless ``config_changes`` say otherwise; it removes the instability, and the errors then fall
-by 3.7-4.0 per doubling up to 256 particles per wavelength.
+only for N T <~ 35 (fast: N <= 64, Alfven: N <= 32, slow: N <= 16). ``borve_correction``
+(subtract B (div B) from the force, Borve et al. 2001) is therefore switched on unless
+``config_changes`` say otherwise; it removes the instability, and the errors then fall by
+3.7-4.0 per doubling up to 256 particles per wavelength.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from .._state import Box
 from ..exact import linear_wave_eigenvector
 from ..setup import lattice, make_particles
 from ._registry import register_problem
-from .shock_tube import lattice_density_factor, optional_changes
+from .shock_tube import lattice_density_factor
 
 __all__ = ["linear_wave", "linear_wave_period", "LINEAR_WAVE_B0"]
 
@@ -151,8 +151,7 @@ def linear_wave(
     config = Config(box=box) if config is None else config.replace(box=box)
     if energy_variable is not None:
         config_changes["energy_variable"] = energy_variable
-    for key, value in optional_changes(config, borve_correction=True).items():
-        config_changes.setdefault(key, value)
+    config_changes.setdefault("borve_correction", True)
     config = config.replace(gamma=gamma, **config_changes)
     n = x0.shape[0]
     spacing = np.asarray(box.size) / (np.array([resolution]) if ndim == 1 else np.array([nx, ny]))

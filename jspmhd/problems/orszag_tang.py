@@ -7,7 +7,7 @@ import numpy as np
 from .._config import Config
 from .._state import Box
 from ..setup import lattice, make_particles
-from ._registry import register_problem
+from ._registry import default_config, register_problem
 
 __all__ = ["orszag_tang"]
 
@@ -25,14 +25,13 @@ def orszag_tang(resolution: int = 128, *, config: Config | None = None, **config
 
     Args:
         resolution: particles per side (128).
-        config: base `Config` (default: seed defaults with gamma = 5/3).
+        config: base `Config` (default: `MHD_DEFAULTS` on the seed defaults, gamma = 5/3).
         **config_changes: passed to ``Config.replace``.
 
     Returns: (particles, config).
     """
     box = Box([0.0, 0.0], [1.0, 1.0], periodic=True)
-    config = Config(box=box) if config is None else config.replace(box=box)
-    config = config.replace(gamma=5.0 / 3.0, **config_changes)
+    config = default_config(box, config, gamma=5.0 / 3.0, **config_changes)
     x = lattice(box, resolution)
     rho0, p0 = 25.0 / (36.0 * np.pi), 5.0 / (12.0 * np.pi)
     n = x.shape[0]

@@ -7,7 +7,7 @@ import numpy as np
 from .._config import Config
 from .._state import Box
 from ..setup import lattice, make_particles
-from ._registry import register_problem
+from ._registry import default_config, register_problem
 
 __all__ = ["rotor", "rotor_profile"]
 
@@ -63,13 +63,13 @@ def rotor(
     Args:
         resolution: particles per unit length in the dense disc (100 sqrt 10).
         rho_in, rho_out, r0, r1, v0, P0, B0, gamma: the problem's parameters.
-        config: base `Config`; **config_changes: passed to ``Config.replace``.
+        config: base `Config` (default: `MHD_DEFAULTS` on the seed defaults);
+            **config_changes: passed to ``Config.replace``.
 
     Returns: (particles, config).
     """
     box = Box([-0.5, -0.5], [0.5, 0.5], periodic=True)
-    config = Config(box=box) if config is None else config.replace(box=box)
-    config = config.replace(gamma=gamma, **config_changes)
+    config = default_config(box, config, gamma=gamma, **config_changes)
     contrast = np.sqrt(rho_in / rho_out)
     n_out = max(int(round(resolution / contrast)), 4)
     dx_out = 1.0 / n_out

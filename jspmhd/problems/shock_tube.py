@@ -8,29 +8,24 @@ of undisturbed neighbours; the box is then open (non-periodic) and covers those 
 
 Inflow: a state with ``vx != 0`` pointing into the domain keeps flowing in when the boundary
 layer is long enough to supply it: ``inflow_time`` adds ``|vx| inflow_time`` of extra fixed
-particles at that end. Fixed particles keep their velocity; if the integrator advances their
-positions (dx/dt = v for every particle) the layer moves in as a rigid, undisturbed column and
-the far state enters the domain. Fixed particles stay fixed once inside ``x_range`` (the engine
-has no fixed-to-free conversion), so the inflow state is exact there only until the first wave
-reaches them. NOTE: the engine's integrator does not drift fixed particles at all
-(`jspmhd.integrate.drift`), so with the current engine an inflow boundary stays put and a gap
-opens behind inflowing gas; inflow needs the engine to drift fixed particles with their own
-velocity (see the project report). Outflow (vx pointing out of the domain) and states at rest
-work as they are.
+particles at that end and sets ``Config.drift_fixed``, so that the fixed particles move with
+their own (constant) velocity: the layer moves in as a rigid, undisturbed column and the far
+state enters the domain (an outflowing layer moves out likewise; the box is widened for it).
+Fixed particles stay fixed once inside ``x_range`` (there is no fixed-to-free conversion), so
+the inflow state is exact there only until the first wave reaches them.
 
 Defaults for 1D: the tensile correction is off (``tensile_eps = 0``): in 1D with hfact = 1.2
 the paper's R = eps (W_ab/W(dp))^n equals eps for nearest neighbours, so it removes ~80% of the
 anisotropic stress between them and the transverse (vy, By) dynamics go wrong (Brio-Wu L1(vy)
 0.25 with it, 0.06 without). Without it the conservative force is unstable wherever beta < 1
 (the right state of Brio-Wu: a static grid-scale mode with a growth rate ~1.6 N per unit time,
-N particles per unit length), so that errors grow with resolution. Where the engine has a
-``borve_correction`` option (subtract B (div B) from the force, Borve et al. 2001, as Phantom
-does) it is switched on: it removes that instability (see the project report).
+N particles per unit length), so that errors grow with resolution; ``borve_correction = True``
+(subtract B (div B) from the force, Borve et al. 2001, as Phantom does) removes that
+instability and is the default here (``config_changes`` may override it).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 
@@ -39,7 +34,7 @@ import numpy as np
 from .._config import Config
 from .._state import Box
 from ..setup import make_particles
-from ._registry import register_problem
+from ._registry import MHD_DEFAULTS, register_problem
 
 __all__ = [
     "shock_tube",
@@ -47,15 +42,7 @@ __all__ = [
     "STATE_KEYS",
     "jump_profile",
     "lattice_density_factor",
-    "optional_changes",
 ]
-
-
-def optional_changes(config: Config, **changes) -> dict:
-    """The subset of ``changes`` that name fields ``config`` has (options of newer engines,
-    e.g. ``borve_correction``, applied only where the engine supports them)."""
-    fields = {f.name for f in dataclasses.fields(config)}
-    return {k: v for k, v in changes.items() if k in fields}
 
 STATE_KEYS = ("rho", "P", "vx", "vy", "vz", "Bx", "By", "Bz")
 
@@ -183,7 +170,7 @@ def shock_tube(
         boundary_width: depth of each fixed boundary layer in smoothing lengths of its state
             (6: the free particles and the fixed ones that they see have full kernels).
         inflow_time: extra boundary layer, |vx| * inflow_time deep, at an end where the state
-            flows into the domain (see the module docstring).
+            flows into the domain, and fixed particles that drift (see the module docstring).
         normalise_mass: scale the (equal) particle mass by 1/`lattice_density_factor` so that
             the solved SPH density of the undisturbed states equals rho (otherwise it is
             higher by 0.18% for the cubic spline at hfact 1.2); the spacing is unchanged.
@@ -205,7 +192,7 @@ def shock_tube(
         raise ValueError("smoothing, boundary_width and inflow_time must be >= 0")
 
     if config is None:
-        base = Config(box=Box([xa], [xb], periodic=False), tensile_eps=0.0)
+        base = Config(box=Box([xa], [xb], periodic=False), **MHD_DEFAULTS)
     else:
         base = config
     probe = base.replace(**config_changes) if config_changes else base
@@ -227,8 +214,13 @@ def shock_tube(
     x = np.concatenate([x_left, x_right])
     fixed = (x < xa) | (x > xb)
 
-    box = Box([x[0] - 0.5 * dxL], [x[-1] + 0.5 * dxR], periodic=False)
-    extra = optional_changes(base, borve_correction=True)
+    drifting = inflow_time > 0 and (L["vx"] != 0.0 or R["vx"] != 0.0)
+    out_l = max(-L["vx"], 0.0) * inflow_time if drifting else 0.0  # outflowing layers move
+    out_r = max(R["vx"], 0.0) * inflow_time if drifting else 0.0   # out: room for them
+    box = Box([x[0] - 0.5 * dxL - out_l], [x[-1] + 0.5 * dxR + out_r], periodic=False)
+    extra = {"borve_correction": True}
+    if drifting:
+        extra["drift_fixed"] = True
     extra = {k: v for k, v in extra.items() if k not in config_changes}
     config = base.replace(box=box, gamma=gamma, **extra, **config_changes)
 
