@@ -75,8 +75,7 @@ def main(argv=None):
     fn = tune._compiled("grad", tune._hashable_options(opts))
     params = tune._as_params(seed)
     t0 = time.perf_counter()
-    with tune._errors_off():
-        compiled = fn.lower(dynamic, static, params).compile()
+    compiled = fn.lower(dynamic, static, params).compile()
     compile_s = time.perf_counter() - t0
     rss_compiled = _rss_mb()
     mem = compiled.memory_analysis()
@@ -102,8 +101,8 @@ def main(argv=None):
           f"{float(grads['tensile_n']):+.4g}, min r/h {sep:.3f}, "
           f"dt ratio {float(info.dt_ratio):.2f}, valid {bool(info.valid)}")
     if not bool(info.positive_u):
-        print("                   (u < 0 at some step of this run: the equation of state's sound "
-              "speed sqrt(max(u, 0)) has an infinite derivative at 0, so the gradient is NaN)")
+        print("                   (u < 0 at some step of this run: the state is unphysical there "
+              "and the gradient describes a broken run)")
 
     total_t, parts_t, infos_t = tune.value(obj, tuned, compiler_options=opts)
     print(f"tuned (eps, n) = ({tuned['tensile_eps']:.3g}, {tuned['tensile_n']:.3g}): loss "

@@ -215,9 +215,9 @@ class RunInfo(eqx.Module):
             functions the engine's convergence check does not raise, so that one diverging
             parameter value does not abort a landscape or a fit; it is reported here).
         positive_u: True if the internal energy stayed >= 0 at every evaluation (with the
-            total-energy variable a violent run can drive u < 0; the equation of state then
-            clamps the sound speed at 0, whose square root has an infinite derivative there,
-            so the reverse-mode gradient of such a run is NaN).
+            total-energy variable a violent run can drive u < 0; the sound speed is then 0
+            with a zero derivative, so the gradient stays finite, but it describes an
+            unphysical run).
     """
 
     overflow: Array

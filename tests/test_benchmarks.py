@@ -1,0 +1,22 @@
+"""The benchmark scripts run end to end at toy sizes (their full sizes are for the notes)."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(f"_bench_{name}", BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bench_tune_runs_at_toy_size(capsys):
+    _load("bench_tune").main(["--resolution", "8", "--steps", "6", "--fast-compile"])
+    out = capsys.readouterr().out
+    assert "gradient (s)" in out and "no fix (eps = 0)" in out
+    assert "nan" not in out.lower()
