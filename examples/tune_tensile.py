@@ -9,7 +9,8 @@
    Brio-Wu L1 error + uniform-field clumping + linear Alfven-wave amplitude/phase error),
    computed in one compiled (vmapped) call.
 3. Adam (optax) from the seed's (0.8, 5), with eps = softplus(a) >= 0, n = 1 + softplus(b).
-4. The tuned run side by side with the seed defaults.
+4. The tuned run side by side with the seed defaults (Brio-Wu, the Alfven wave, the uniform
+   field, and the blast wave).
 
     python examples/tune_tensile.py [--scale small|tiny|full] [--steps 20] [--out figures/]
 
@@ -153,6 +154,25 @@ def side_by_side(objective, tuned, out, opts=None):
     plt.close(fig)
 
 
+def blast_wave(tuned, out, resolution, opts=None):
+    """The blast wave (beta = 0.25 outside) with eps = 0, the seed and the tuned values:
+    particles coloured by density, and their minimum neighbour separation."""
+    problem = tune.blast_wave_problem(resolution)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 5))
+    seps = {}
+    for ax, (label, params) in zip(axes, (("eps = 0", OFF), ("seed", SEED), ("tuned", tuned))):
+        final, _ = tune.final_state(problem, params, compiler_options=opts)
+        seps[label] = float(tune.min_separation(final, problem.config))
+        x = np.asarray(final.x)
+        ax.scatter(x[:, 0], x[:, 1], c=np.asarray(final.rho), s=4)
+        ax.set_aspect("equal")
+        ax.set_title(f"blast wave, {label}: min r/h {seps[label]:.2f}")
+    fig.tight_layout()
+    fig.savefig(out / "tune_blast_wave.png", dpi=120)
+    plt.close(fig)
+    return seps
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -204,6 +224,8 @@ def main(argv=None):
     fit_figure(fit, args.out)
     tuned = fit.best
     side_by_side(objective, tuned, args.out, opts)
+    blast_seps = blast_wave(tuned, args.out, {"tiny": 16, "small": 48, "full": 100}[args.scale],
+                            opts)
 
     # a longer run than the objective's (600 steps at 0.4 x the stable step, saturated):
     # does the tuned correction stay robust where the objective cannot look?
@@ -228,6 +250,7 @@ def main(argv=None):
     print(f"  long run ({long.particles.n} particles, {long.n_steps} steps, t = {long.t_end:.2f}): "
           + "; ".join(f"{k}: min r/h {v[0]:.3f}, C {v[1]:.3f}, finite {v[2]}, u >= 0 {v[3]}"
                       for k, v in long_sep.items()))
+    print("  blast wave min r/h: " + ", ".join(f"{k} {v:.3f}" for k, v in blast_seps.items()))
     print(f"  figures in {args.out}/, total {time.perf_counter() - t_start:.0f} s")
 
 
