@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
+from ._pairs import gather, pair_geometry
 from .kernels import AbstractKernel
 
 __all__ = [
@@ -159,8 +160,6 @@ def density_on_list(x: Array, m: Array, idx: Array, h0: Array, config, *, skin=N
         (pairs, m_b, result): the `jspmhd._pairs.Pairs`, the (N, K) neighbour masses (0 for
         padding) and the `DensityResult`.
     """
-    from ._pairs import gather, pair_geometry
-
     skin = config.neighbours.skin if skin is None else skin
     pairs = pair_geometry(x, idx, config.box)
     m_b = jnp.where(pairs.mask, gather(m, idx), 0.0)

@@ -93,10 +93,8 @@ def drift(particles: Particles, velocity: Array, dt, config: Config) -> Particle
     periodic axes."""
     ndim = particles.ndim
     x = particles.x + dt * velocity[:, :ndim]
-    if config.drift_fixed:
-        x = jnp.where(particles.fixed[:, None], particles.x + dt * particles.v[:, :ndim], x)
-    else:
-        x = jnp.where(particles.fixed[:, None], particles.x, x)
+    x_fixed = particles.x + dt * particles.v[:, :ndim] if config.drift_fixed else particles.x
+    x = jnp.where(particles.fixed[:, None], x_fixed, x)
     return dataclasses.replace(particles, x=config.box.wrap(x))
 
 

@@ -146,6 +146,15 @@ class NeighbourCapacity(eqx.Module):
         """Number of cells in the stencil: 3 per axis with more than one cell, else 1."""
         return 3 ** sum(c > 1 for c in self.cells_per_axis)
 
+    def capped(self, n: int) -> NeighbourCapacity:
+        """This capacity with no buffer larger than ``n`` particles need: at most n - 1
+        neighbours, n per cell, n candidates (headroom factors on counts near n would otherwise
+        grow the buffers without bound)."""
+        limits = {"max_neighbours": max(n - 1, 1), "cell_capacity": n}
+        if self.stencil_capacity is not None:
+            limits["stencil_capacity"] = n
+        return self.replace(**{k: min(getattr(self, k), v) for k, v in limits.items()})
+
     def candidates(self) -> int:
         """Candidate slots per particle: ``stencil_capacity``, capped at (stencil cells) *
         ``cell_capacity``."""
@@ -562,12 +571,10 @@ def _sized(cells_per_axis, positions, h, box, support, skin, multiplier, minimum
         t = max(t, minimum.candidates())
     # round up, so that similar states share capacities and hence compiled functions
     k, c, t = _round_up(k, 4), _round_up(c, 2), _round_up(t, 8)
-    # never more than the particles there are (a headroom factor on a count near N would
-    # otherwise make re-allocation grow the buffers without bound)
-    n = x.shape[0]
-    k, c = min(k, max(n - 1, 1)), min(c, n)
-    t = min(t, probe.stencil_cells * c, n)
-    cap = NeighbourCapacity(k, c, cells_per_axis, support, skin, stencil_capacity=t)
+    cap = NeighbourCapacity(k, c, cells_per_axis, support, skin, stencil_capacity=t).capped(
+        x.shape[0])
+    cap = cap.replace(stencil_capacity=min(cap.stencil_capacity,
+                                           cap.stencil_cells * cap.cell_capacity))
     return build(cap, x, h, box)
 
 

@@ -463,13 +463,14 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
     x, h = jnp.asarray(p.x), jnp.asarray(p.h)
     stats = {k: float(v) for k, v in carry.nb_stats.items()}
     seen_radius = stats.get("max_radius", 0.0)
-    periodic_sizes = [float(s) for s, per in zip(np.asarray(box.size), box.periodic) if per]
-    if periodic_sizes and 2.0 * seen_radius > min(periodic_sizes):
+    try:
+        box.check_support(seen_radius)
+    except ValueError:
         raise RuntimeError(
             f"simulation: a smoothing length grew until its search radius ({seen_radius:.3g}) "
-            f"exceeds half the periodic box ({min(periodic_sizes):.3g}) between t = "
-            f"{float(start_t):.6g} and t = {float(carry.t):.6g}; the flow "
-            "has run away (check u >= 0, or try a smaller courant number)")
+            f"reaches half the periodic box between t = {float(start_t):.6g} and t = "
+            f"{float(carry.t):.6g}; the flow has run away (check u >= 0, or try a smaller "
+            "courant number)") from None
     widths = np.asarray(box.size, dtype=float) / np.asarray(cap.cells_per_axis, dtype=float)
     if any(c > 1 and seen_radius * (1 + 1e-6) >= w for c, w in zip(cap.cells_per_axis, widths)):
         # h outgrew the cells: a coarser grid, sized afresh
@@ -488,17 +489,13 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
             changes["stencil_capacity"] = max(
                 new.stencil_capacity, math.ceil(multiplier * stats.get("max_candidates", 0)))
     new = dataclasses.replace(new, **changes)
-    n = x.shape[0]
     if new == cap:  # nothing visible to grow: grow everything
         grow = {"max_neighbours": math.ceil(multiplier * cap.max_neighbours),
                 "cell_capacity": math.ceil(multiplier * cap.cell_capacity)}
         if getattr(cap, "stencil_capacity", None) is not None:
             grow["stencil_capacity"] = math.ceil(multiplier * cap.stencil_capacity)
         new = dataclasses.replace(cap, **grow)
-    # no buffer needs more slots than there are particles
-    limits = {"max_neighbours": max(n - 1, 1), "cell_capacity": n, "stencil_capacity": n}
-    new = dataclasses.replace(new, **{
-        k: min(getattr(new, k), v) for k, v in limits.items() if getattr(new, k) is not None})
+    new = new.capped(x.shape[0])
     if new == cap:
         raise RuntimeError(
             "neighbours: the list overflows with every buffer at its largest (N particles); "
