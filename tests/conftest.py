@@ -45,6 +45,28 @@ def cell_result(nb, index: int = -1):
     return ast.literal_eval(out[0]["data"]["text/plain"])
 
 
+def energy_terms(p, d):
+    """Per-particle m de/dt assembled from the returned rates (any energy variable), (N,)."""
+    import jax.numpy as jnp
+
+    B = p.Brho * d.rho[:, None]
+    return p.m * (
+        jnp.sum(p.v * d.dvdt, -1) + d.dudt + jnp.sum(B * d.dBrhodt, -1)
+        + 0.5 * jnp.sum(p.Brho**2, -1) * d.drhodt
+    )
+
+
+def energy_residual(p, d, subtract_tensile_work=False) -> float:
+    """|sum m de/dt| / sum |m de/dt| (optionally less the work of the tensile term)."""
+    import jax.numpy as jnp
+
+    terms = energy_terms(p, d)
+    total = jnp.sum(terms)
+    if subtract_tensile_work:
+        total = total - jnp.sum(p.m * jnp.sum(p.v * d.dvdt_tensile, -1))
+    return float(jnp.abs(total) / jnp.sum(jnp.abs(terms)))
+
+
 def shared_reference(name: str) -> Path:
     """Path of a file in the shared reference folder; skips the test if it is absent."""
     path = SHARED_REFERENCE / name

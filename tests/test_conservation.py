@@ -4,7 +4,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import random_state
+from conftest import energy_residual, energy_terms, random_state
 
 import jspmhd
 import jspmhd.equations as jd
@@ -15,23 +15,6 @@ TOL = 1e-12
 def _momentum_residual(p, d):
     m = p.m[:, None]
     return float(jnp.max(jnp.abs(jnp.sum(m * d.dvdt, 0))) / jnp.sum(m * jnp.abs(d.dvdt)))
-
-
-def _energy_terms(p, d):
-    """Per-particle m de/dt assembled from the returned rates (any energy variable)."""
-    B = p.Brho * d.rho[:, None]
-    return p.m * (
-        jnp.sum(p.v * d.dvdt, -1) + d.dudt + jnp.sum(B * d.dBrhodt, -1)
-        + 0.5 * jnp.sum(p.Brho**2, -1) * d.drhodt
-    )
-
-
-def _energy_residual(p, d, subtract_tensile_work=False):
-    terms = _energy_terms(p, d)
-    total = jnp.sum(terms)
-    if subtract_tensile_work:
-        total = total - jnp.sum(p.m * jnp.sum(p.v * d.dvdt_tensile, -1))
-    return float(jnp.abs(total) / jnp.sum(jnp.abs(terms)))
 
 
 @pytest.fixture(scope="module", params=[1, 2, 3], ids=lambda n: f"{n}D")
@@ -50,9 +33,9 @@ def test_momentum_conserved_all_terms_on(state):
 def test_energy_conserved_with_dissipation(state):
     p, cfg = state
     d = jspmhd.derivatives(p, cfg.replace(tensile_eps=0.0))
-    assert _energy_residual(p, d) < TOL
+    assert energy_residual(p, d) < TOL
     # total-energy variable: the returned de/dt equals the sum of its parts particle by particle
-    parts = _energy_terms(p, d)
+    parts = energy_terms(p, d)
     assert float(jnp.max(jnp.abs(p.m * d.denergydt - parts)) / jnp.max(jnp.abs(parts))) < TOL
     assert float(jnp.abs(jnp.sum(p.m * d.denergydt)) / jnp.sum(jnp.abs(parts))) < TOL
 
@@ -62,8 +45,8 @@ def test_energy_rate_equals_tensile_work(state):
     p, cfg = state
     d = jspmhd.derivatives(p, cfg)
     work = jnp.sum(p.m * jnp.sum(p.v * d.dvdt_tensile, -1))
-    assert abs(float(work)) / float(jnp.sum(jnp.abs(_energy_terms(p, d)))) > 1e-3
-    assert _energy_residual(p, d, subtract_tensile_work=True) < TOL
+    assert abs(float(work)) / float(jnp.sum(jnp.abs(energy_terms(p, d)))) > 1e-3
+    assert energy_residual(p, d, subtract_tensile_work=True) < TOL
     d0 = jspmhd.derivatives(p, cfg.replace(tensile_eps=0.0))
     np.testing.assert_allclose(d.dudt, d0.dudt, rtol=1e-13, atol=1e-13 * float(
         jnp.max(jnp.abs(d0.dudt))))
@@ -73,7 +56,7 @@ def test_conservative_tensile_variant_conserves_energy(state):
     p, cfg = state
     cfg = cfg.replace(tensile_energy="conservative")
     d = jspmhd.derivatives(p, cfg)
-    assert _energy_residual(p, d) < TOL
+    assert energy_residual(p, d) < TOL
     assert _momentum_residual(p, d) < TOL
 
 
@@ -81,7 +64,7 @@ def test_thermal_energy_variable():
     p, cfg = random_state(2, seed=21, energy_variable="thermal")
     d = jspmhd.derivatives(p, cfg.replace(tensile_eps=0.0))
     np.testing.assert_array_equal(d.denergydt, d.dudt)
-    assert _energy_residual(p, d) < TOL
+    assert energy_residual(p, d) < TOL
     assert _momentum_residual(p, d) < TOL
 
 
@@ -132,8 +115,8 @@ def test_checks_catch_a_perturbed_term(monkeypatch):
     p, cfg = random_state(2, seed=12)
     cfg = cfg.replace(tensile_eps=0.0)
     good = _fresh_derivatives(p, cfg)
-    assert _momentum_residual(p, good) < TOL and _energy_residual(p, good) < TOL
+    assert _momentum_residual(p, good) < TOL and energy_residual(p, good) < TOL
     monkeypatch.setattr(jd, "stress_projections", _perturbed_stress(1.0 + 1e-6))
     bad = _fresh_derivatives(p, cfg)
     assert _momentum_residual(p, bad) > 100 * TOL
-    assert _energy_residual(p, bad) > 100 * TOL
+    assert energy_residual(p, bad) > 100 * TOL

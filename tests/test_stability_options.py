@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import random_state
+from conftest import energy_residual, random_state
 
 import jspmhd
 from jspmhd.integrate import drift
@@ -98,10 +98,7 @@ def test_shear_resistive_signal():
     p, cfg = random_state(2, seed=50)
     cfg = cfg.replace(tensile_eps=0.0, resistivity_signal="shear")
     d = jspmhd.derivatives(p, cfg)
-    terms = p.m * (jnp.sum(p.v * d.dvdt, -1) + d.dudt + jnp.sum(p.Brho * d.rho[:, None]
-                                                                * d.dBrhodt, -1)
-                   + 0.5 * jnp.sum(p.Brho**2, -1) * d.drhodt)
-    assert float(jnp.abs(jnp.sum(terms)) / jnp.sum(jnp.abs(terms))) < TOL
+    assert energy_residual(p, d) < TOL
     assert float(jnp.min(d.dudt_heating)) >= 0.0
     fast = jspmhd.derivatives(p, cfg.replace(resistivity_signal="fast"))
     assert float(jnp.max(jnp.abs(d.dBrhodt - fast.dBrhodt))) > 1e-3 * float(
