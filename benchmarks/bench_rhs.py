@@ -44,7 +44,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     d = jax.block_until_ready(rhs(particles, config))
     compile_s = time.perf_counter() - t0
-    nbr = float(jnp.mean(jnp.sum(d.neighbours.idx < particles.n, axis=1)))
+    nbr = float(jnp.mean(d.neighbours.count))
     best, mean = _time(lambda: rhs(particles, config), args.repeats)
     print(f"particles              {particles.n}")
     print(f"neighbours/particle    {nbr:.1f} (capacity {config.neighbours.max_neighbours})")

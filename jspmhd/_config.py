@@ -88,6 +88,9 @@ class Config(eqx.Module):
         max_density_iterations: iteration limit of that solve (50). Static.
         neighbours: `jspmhd.neighbours.NeighbourCapacity` (static) sizing the neighbour
             buffers, set by the problem setup from `jspmhd.neighbours.allocate`.
+        block_size: rows of the neighbour list per block of the pair passes (static; None:
+            about 8192 pair slots per block, so that a block's temporaries stay in cache).
+            Results depend on it at round-off level only (how XLA orders a row's sum).
     """
 
     box: Box
@@ -111,6 +114,7 @@ class Config(eqx.Module):
     density_tolerance: float = eqx.field(static=True, default=1e-8)
     max_density_iterations: int = eqx.field(static=True, default=50)
     neighbours: Any = eqx.field(static=True, default=None)
+    block_size: int | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         self.validate()
@@ -155,6 +159,10 @@ class Config(eqx.Module):
                 raise ValueError(f"{name}: must be True or False, got {getattr(self, name)!r}")
         if not isinstance(self.kernel, AbstractKernel):
             raise ValueError(f"kernel: allowed: {', '.join(sorted(KERNELS))}")
+        if self.block_size is not None and not (
+                isinstance(self.block_size, int | np.integer) and self.block_size >= 1):
+            raise ValueError(f"block_size: must be None or a positive integer, got "
+                             f"{self.block_size!r}")
         if not (0.0 < self.density_tolerance < 1.0):
             raise ValueError(f"density_tolerance: must be in (0, 1), got {self.density_tolerance}")
         checks = {

@@ -1,21 +1,28 @@
-"""Pair geometry on a dense (N, K) neighbour list padded with index N.
+"""Pair geometry on a dense (N, K) neighbour list padded with index N, and the blocked
+evaluation of pair sums.
 
 Layout: pair scalars are (N, K); pair vectors are stored component-first, (C, N, K), and
 per-particle vectors broadcast as (C, N, 1). Component-first keeps every sum over components
 an elementwise add and every neighbour sum a reduction over the contiguous last axis, which
 XLA:CPU vectorises (a trailing axis of length 2 or 3 does not).
+
+Pair sums run block by block over the rows (`map_rows`: a ``lax.map`` over blocks of about
+2^13 pair slots, then the tail rows of the crowded particles), so that the temporaries of
+a block stay in cache; the formulas see (B, K) blocks with the same layout as above.
 """
 
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
 from ._state import Box
 
 __all__ = ["Pairs", "pair_geometry", "gather", "gather_vector", "as_columns", "pad3",
-           "safe_sqrt", "dot"]
+           "safe_sqrt", "dot", "materialise", "block_pairs", "block_count", "map_blocks",
+           "map_rows"]
 
 
 class Pairs(eqx.Module):
@@ -93,3 +100,109 @@ def pair_geometry(x: Array, idx: Array, box: Box) -> Pairs:
     inv_r = jnp.where(r > 0, 1.0 / jnp.where(r > 0, r, 1.0), 0.0)
     rhat = dx * inv_r[None]
     return Pairs(idx=idx, mask=mask, dx=dx, r=r, rhat=rhat)
+
+
+def materialise(tree, always_true):
+    """Identity that makes XLA compute ``tree`` once, into buffers.
+
+    Without it XLA:CPU fuses a producer into each of its consumers, recomputing it for every
+    one (e.g. the kernel gradients and signal speeds of a pair for each of the dozen pair
+    sums that use them, or the per-cell tables of the neighbour search for each particle).
+    An optimisation barrier does not help (XLA:CPU expands it before fusion), a conditional
+    does: fusion never crosses its boundary. ``always_true`` must be a traced boolean that is
+    True at run time. (Under vmap with a batched predicate the cond becomes a select and the
+    values may be fused again: still correct, only slower.)
+    """
+    def same(t):  # a second, formally different identity (JAX drops a cond whose branches
+        return jax.tree.map(lambda a: a + jnp.zeros((), a.dtype), t)  # are one jaxpr)
+
+    return jax.lax.cond(always_true, lambda t: t, same, tree)
+
+
+def block_pairs(x_a: Array, x: Array, idx: Array, box: Box) -> Pairs:
+    """`Pairs` of a block of rows: x_a (B, ndim) positions of the block's particles, x (N,
+    ndim) all positions, idx (B, K) their neighbour indices padded with N."""
+    n, ndim = x.shape
+    mask = idx < n
+    comps = []
+    for axis in range(ndim):
+        d = x_a[:, axis][:, None] - gather(x[:, axis], idx)
+        if box.periodic[axis]:
+            L = box.size[axis]
+            d = d - L * jnp.round(d / L)
+        comps.append(jnp.where(mask, d, 0.0))
+    dx = jnp.stack(comps)
+    r = safe_sqrt(dot(dx, dx))
+    inv_r = jnp.where(r > 0, 1.0 / jnp.where(r > 0, r, 1.0), 0.0)
+    return Pairs(idx=idx, mask=mask, dx=dx, r=r, rhat=dx * inv_r[None])
+
+
+def block_count(n: int, k: int, block_size: int | None = None) -> int:
+    """Number of row blocks for N particles with K slots: blocks of ``block_size`` rows, or by
+    default of about 2^13 pair slots (the pair temporaries of one block then stay in cache)."""
+    if block_size is None:
+        block_size = max(64, _DEFAULT_BLOCK_SLOTS // max(k, 1))
+    return max(1, -(-n // int(block_size)))
+
+
+_DEFAULT_BLOCK_SLOTS = 2**13
+
+
+def map_blocks(fn, x: Array, idx: Array, box: Box, own, n_blocks: int):
+    """Evaluate a pair sum block by block over the rows of the neighbour list.
+
+    ``fn(pairs, own_block) -> pytree of (B, ...) arrays`` computes the sums of B rows from
+    their `Pairs` (B, K) and the block's slice of ``own`` (a pytree of (N, ...) per-particle
+    arrays; neighbour values are gathered inside ``fn`` from arrays it closes over, with
+    ``pairs.idx``). With ``n_blocks > 1`` the rows are padded to ``n_blocks * B`` (padding rows
+    have no neighbours) and processed in a ``lax.map``, so that the (B, K) temporaries of one
+    block stay in cache; the result is the same as one block of N rows.
+
+    Returns: the pytree of ``fn``'s outputs with leading axis N.
+    """
+    n, k = idx.shape
+    if n_blocks <= 1:
+        return fn(block_pairs(x, x, idx, box), own)
+    size = -(-n // n_blocks)
+    pad = n_blocks * size - n
+
+    def split(a, fill):
+        a = jnp.concatenate([a, jnp.broadcast_to(fill, (pad,) + a.shape[1:]).astype(a.dtype)])
+        return a.reshape((n_blocks, size) + a.shape[1:])
+
+    # padding rows: a copy of particle 0 with no neighbours (finite values, no pairs)
+    blocks = (split(x, x[0]), split(idx, jnp.full((k,), n, idx.dtype)),
+              jax.tree.map(lambda a: split(a, a[0]), own))
+
+    def body(block):
+        xb, ib, ob = block
+        return fn(block_pairs(xb, x, ib, box), ob)
+
+    out = jax.lax.map(body, blocks)
+    return jax.tree.map(lambda a: a.reshape((n_blocks * size,) + a.shape[2:])[:n], out)
+
+
+def map_rows(fn, x: Array, nlist, box: Box, own, n_blocks: int, combine=None):
+    """`map_blocks` over the rows of a `jspmhd.neighbours.NeighbourList`, tail rows included.
+
+    The main rows (N, K) go block by block; the tail rows (the further neighbours of the few
+    particles with more than K) in one more block, whose results are added to their
+    particles' rows with ``combine(main, tail)`` (default: addition; a tail's zero row is
+    the identity for particles without one, so ``combine`` may also be a maximum of
+    non-negative values).
+
+    Returns: the pytree of ``fn``'s outputs with leading axis N.
+    """
+    out = map_blocks(fn, x, nlist.idx, box, own, n_blocks)
+    ids = nlist.tail_ids
+    if ids.shape[0] == 0:
+        return out
+    n = x.shape[0]
+    safe = jnp.minimum(ids, n - 1)
+    tail = fn(block_pairs(x[safe], x, nlist.tail_idx, box),
+              jax.tree.map(lambda a: a[safe], own))
+    slot = nlist.tail_slot()
+    tail = jax.tree.map(
+        lambda t: jnp.concatenate([t, jnp.zeros((1,) + t.shape[1:], t.dtype)])[slot], tail)
+    combine = combine or (lambda a, b: jax.tree.map(jnp.add, a, b))
+    return combine(out, tail)

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from . import _pairs as _blocks
 from . import neighbours as _nb
 from ._config import Config
 from ._pairs import Pairs, as_columns, dot, gather, gather_vector, safe_sqrt
@@ -31,7 +32,7 @@ from .momentum import (
     tensile_acceleration,
 )
 from .switches import SwitchInputs
-from .tensile import tensile_factor
+from .tensile import tensile_factor_or_zero
 
 __all__ = ["Derivatives", "derivatives", "internal_energy", "check_particles", "ensure_neighbours"]
 
@@ -106,7 +107,7 @@ def solve_state_density(
     x, m = particles.x, particles.m
 
     def attempt(nl, h0):
-        return (nl, *density_on_list(x, m, nl.idx, h0, config))
+        return (nl, *density_on_list(x, m, nl.dense(), h0, config))
 
     first = attempt(nlist, particles.h)
 
@@ -133,29 +134,27 @@ def _derivatives(particles: Particles, config: Config) -> Derivatives:
             "positions)",
         )
     rho, omega = dens.rho, dens.omega
-    idx, r, rhat = pairs.idx, pairs.r, pairs.rhat
+    idx = nlist.idx
     v, Brho = particles.v, particles.Brho
     B = Brho * rho[:, None]
     u = internal_energy(particles, rho)
     P = config.eos.pressure(rho, u)
     c = config.eos.sound_speed(rho, u)
+    inv_h, inv_omega, coef = 1.0 / h, 1.0 / omega, 1.0 / (omega * rho**2)
+    n_blocks = _blocks.block_count(particles.n, idx.shape[1], config.block_size)
 
-    # neighbour quantities: scalars (N, K), vectors component-first (3, N, K)
-    v_b, B_b = gather_vector(v, idx), gather_vector(B, idx)
-    inv_h, inv_omega, coef_a = 1.0 / h, 1.0 / omega, 1.0 / (omega * rho**2)
-    rho_b, P_b, c_b, u_b, h_b, inv_h_b, inv_omega_b, coef_b = (
-        gather(q, idx) for q in (rho, P, c, u, h, inv_h, inv_omega, coef_a)
-    )
-    v_a, B_a = as_columns(v), as_columns(B)
+    # pass 1: SPH gradient estimates for the switches
+    def gradient_block(pairs, a):
+        m_b = jnp.where(pairs.mask, gather(particles.m, pairs.idx), 0.0)
+        F_a = kernel.gradient_inverse(pairs.r, a["inv_h"][:, None], ndim)
+        v_ab = as_columns(a["v"]) - gather_vector(v, pairs.idx)
+        B_ab = as_columns(a["B"]) - gather_vector(B, pairs.idx)
+        return gradient_estimates(m_b, pairs.r, F_a[None] * pairs.rhat, F_a, v_ab, B_ab,
+                                  a["u"], gather(u, pairs.idx), a["rho"],
+                                  gather(rho, pairs.idx), a["omega"])
 
-    F_a = kernel.gradient_inverse(r, inv_h[:, None], ndim)
-    F_b = kernel.gradient_inverse(r, inv_h_b, ndim)
-    gradW_a = F_a[None] * rhat
-    gradW_b = F_b[None] * rhat
-    v_ab = v_a - v_b
-    B_ab = B_a - B_b
-
-    grads = gradient_estimates(m_b, r, gradW_a, F_a, v_ab, B_ab, u, u_b, rho, rho_b, omega)
+    own = dict(v=v, B=B, u=u, rho=rho, omega=omega, inv_h=inv_h)
+    grads = _blocks.map_rows(gradient_block, particles.x, nlist, box, own, n_blocks)
     Bmag = safe_sqrt(jnp.sum(B**2, axis=-1))
     inputs = SwitchInputs(
         h=h, rho=rho, u=u, sound_speed=c, fast_speed=jnp.sqrt(c**2 + Bmag**2 / rho),
@@ -165,57 +164,83 @@ def _derivatives(particles: Particles, config: Config) -> Derivatives:
     alpha, dalpha = config.viscosity.evaluate(particles.alpha, inputs)
     alpha_B, dalpha_B = config.resistivity.evaluate(particles.alpha_B, inputs)
     alpha_u, dalpha_u = config.conductivity.evaluate(particles.alpha_u, inputs)
-    alpha_b, alphaB_b, alphau_b = (gather(q, idx) for q in (alpha, alpha_B, alpha_u))
 
-    # conservative part: momentum (13), induction (17), energy (16) / thermal
-    iso_a, aniso_a = stress_projections(P[:, None], B_a, coef_a[:, None], gradW_a)
-    iso_b, aniso_b = stress_projections(P_b, B_b, coef_b, gradW_b)
-    dvdt = momentum_rate(m_b, iso_a, aniso_a, iso_b, aniso_b)
-    dBrhodt = induction_rate(m_b, v_ab, B_a, gradW_a, coef_a)
-    drhodt = density_rate(m_b, v_ab, gradW_a, omega)
-    dudt = thermal_energy_rate(m_b, v_ab, gradW_a, P, coef_a)
-    dedt = total_energy_rate(m_b, v_a, v_b, iso_a, aniso_a, iso_b, aniso_b)
-    if config.borve_correction:  # subtract B_a (div B)_a, div B in the force's own form
-        dvdt_divB = B.T * divergence_B_symmetric(m_b, B_a, B_b, gradW_a, gradW_b, coef_a,
-                                                 coef_b)[None]
-        dvdt = dvdt - dvdt_divB
-        dedt = dedt - dot(v.T, dvdt_divB)  # its work goes into e, u unchanged
+    # pass 2: momentum (13), induction (17), energy (16) / thermal, tensile correction
+    # (14-15), dissipation and the signal speeds of the time step
+    def force_block(pairs, a):
+        r, rhat, nb = pairs.r, pairs.rhat, pairs.idx
+        m_b = jnp.where(pairs.mask, gather(particles.m, nb), 0.0)
+        v_a, B_a, v_b, B_b = (as_columns(a["v"]), as_columns(a["B"]), gather_vector(v, nb),
+                              gather_vector(B, nb))
+        P_b, c_b, u_b, rho_b, h_b, inv_h_b, inv_omega_b, coef_b = (
+            gather(q, nb) for q in (P, c, u, rho, h, inv_h, inv_omega, coef))
+        alpha_b, alphaB_b, alphau_b = (gather(q, nb) for q in (alpha, alpha_B, alpha_u))
+        coef_a = a["coef"]
+        F_a = kernel.gradient_inverse(r, a["inv_h"][:, None], ndim)
+        F_b = kernel.gradient_inverse(r, inv_h_b, ndim)
+        cf_a = fast_speed_along(a["c"][:, None], B_a, a["rho"][:, None], rhat)
+        cf_b = fast_speed_along(c_b, B_b, rho_b, rhat)
+        # computed once per pair slot, not once for each of the sums below
+        F_a, F_b, cf_a, cf_b = _blocks.materialise((F_a, F_b, cf_a, cf_b), r[0, 0] >= 0)
+        Fbar = 0.5 * (F_a * a["inv_omega"][:, None] + F_b * inv_omega_b)
+        gradW_a = F_a[None] * rhat
+        gradW_b = F_b[None] * rhat
+        v_ab = v_a - v_b
 
-    # tensile correction (14-15)
-    R = tensile_factor(kernel, r, h[:, None], h_b, config.hfact, config.tensile_eps,
-                       config.tensile_n)
-    dvdt_R = tensile_acceleration(m_b, R, aniso_a, aniso_b)
-    dvdt = dvdt + dvdt_R
-    if config.tensile_energy == "paper":
-        dedt = dedt + dot(v.T, dvdt_R)  # (16): work of R goes into e, u unchanged
-    else:  # R enters (16) like S: total energy conserved, the work heats the gas
-        mR = m_b * R
-        dedt = dedt - jnp.sum(mR * (dot(v_b, aniso_a) + dot(v_a, aniso_b)), axis=-1)
-        dudt = dudt + jnp.sum(mR * dot(v_ab, aniso_a), axis=-1)
+        iso_a, aniso_a = stress_projections(a["P"][:, None], B_a, coef_a[:, None], gradW_a)
+        iso_b, aniso_b = stress_projections(P_b, B_b, coef_b, gradW_b)
+        dvdt = momentum_rate(m_b, iso_a, aniso_a, iso_b, aniso_b)
+        dBrhodt = induction_rate(m_b, v_ab, B_a, gradW_a, coef_a)
+        drhodt = density_rate(m_b, v_ab, gradW_a, a["omega"])
+        dudt = thermal_energy_rate(m_b, v_ab, gradW_a, a["P"], coef_a)
+        dedt = total_energy_rate(m_b, v_a, v_b, iso_a, aniso_a, iso_b, aniso_b)
+        if config.borve_correction:  # subtract B_a (div B)_a, div B in the force's own form
+            dvdt_divB = a["B"].T * divergence_B_symmetric(m_b, B_a, B_b, gradW_a, gradW_b,
+                                                          coef_a, coef_b)[None]
+            dvdt = dvdt - dvdt_divB
+            dedt = dedt - dot(a["v"].T, dvdt_divB)  # its work goes into e, u unchanged
 
-    # dissipation
-    cf_a = fast_speed_along(c[:, None], B_a, rho[:, None], rhat)
-    cf_b = fast_speed_along(c_b, B_b, rho_b, rhat)
-    Fbar = 0.5 * (F_a * inv_omega[:, None] + F_b * inv_omega_b)
-    diss = dissipation_rates(
-        m_b=m_b, rhat=rhat, v_a=v_a, v_b=v_b, B_a=B_a, B_b=B_b, u_a=u, u_b=u_b, P_a=P,
-        P_b=P_b, rho_a=rho, rho_b=rho_b, Fbar=Fbar, cf_a=cf_a, cf_b=cf_b,
-        alpha_a=alpha, alpha_b=alpha_b, alphaB_a=alpha_B, alphaB_b=alphaB_b,
-        alphau_a=alpha_u, alphau_b=alphau_b, beta=config.viscosity_beta,
-        resistivity_signal=config.resistivity_signal,
-    )
-    dvdt = (dvdt + diss.dvdt).T
-    dBrhodt = (dBrhodt + diss.dBrhodt).T
-    dvdt_R = dvdt_R.T
-    dudt = dudt + diss.dudt
-    dedt = dedt + diss.dedt
+        R = tensile_factor_or_zero(kernel, r, a["h"][:, None], h_b, config.hfact,
+                                   config.tensile_eps, config.tensile_n)
+        dvdt_R = tensile_acceleration(m_b, R, aniso_a, aniso_b)
+        dvdt = dvdt + dvdt_R
+        if config.tensile_energy == "paper":
+            dedt = dedt + dot(a["v"].T, dvdt_R)  # (16): work of R goes into e, u unchanged
+        else:  # R enters (16) like S: total energy conserved, the work heats the gas
+            mR = m_b * R
+            dedt = dedt - jnp.sum(mR * (dot(v_b, aniso_a) + dot(v_a, aniso_b)), axis=-1)
+            dudt = dudt + jnp.sum(mR * dot(v_ab, aniso_a), axis=-1)
+
+        diss = dissipation_rates(
+            m_b=m_b, rhat=rhat, v_a=v_a, v_b=v_b, B_a=B_a, B_b=B_b, u_a=a["u"], u_b=u_b,
+            P_a=a["P"], P_b=P_b, rho_a=a["rho"], rho_b=rho_b, Fbar=Fbar, cf_a=cf_a, cf_b=cf_b,
+            alpha_a=a["alpha"], alpha_b=alpha_b, alphaB_a=a["alpha_B"], alphaB_b=alphaB_b,
+            alphau_a=a["alpha_u"], alphau_b=alphau_b, beta=config.viscosity_beta,
+            resistivity_signal=config.resistivity_signal,
+        )
+        vdotr = dot(v_ab, rhat, ndim)
+        vsig = jnp.where(pairs.mask,
+                         0.5 * (cf_a + cf_b + config.viscosity_beta * jnp.abs(vdotr)), 0.0)
+        return dict(dvdt=(dvdt + diss.dvdt).T, dBrhodt=(dBrhodt + diss.dBrhodt).T,
+                    dvdt_R=dvdt_R.T, dudt=dudt + diss.dudt, dedt=dedt + diss.dedt,
+                    drhodt=drhodt, dudt_dissipation=diss.dudt, heating=diss.heating,
+                    vsig_max=jnp.max(vsig, axis=1))
+
+    own = dict(v=v, B=B, P=P, c=c, u=u, rho=rho, h=h, inv_h=inv_h, inv_omega=inv_omega,
+               coef=coef, omega=omega, alpha=alpha, alpha_B=alpha_B, alpha_u=alpha_u)
+    def combine(main, tail):
+        out = jax.tree.map(jnp.add, main, tail)
+        out["vsig_max"] = jnp.maximum(main["vsig_max"], tail["vsig_max"])
+        return out
+
+    out = _blocks.map_rows(force_block, particles.x, nlist, box, own, n_blocks, combine)
+    dvdt, dBrhodt, dvdt_R, dudt, dedt = (out[k] for k in ("dvdt", "dBrhodt", "dvdt_R", "dudt",
+                                                          "dedt"))
+    drhodt = out["drhodt"]
     denergydt = dedt if particles.energy_variable == "total" else dudt
 
     # time step: C_cour h / max_b v_sig and C_force sqrt(h/|a|)
-    vdotr = dot(v_ab, rhat, ndim)
-    vsig = jnp.where(pairs.mask, 0.5 * (cf_a + cf_b + config.viscosity_beta * jnp.abs(vdotr)),
-                     0.0)
-    vsig_max = jnp.maximum(jnp.max(vsig, axis=1), inputs.fast_speed)
+    vsig_max = jnp.maximum(out["vsig_max"], inputs.fast_speed)
     accel = safe_sqrt(jnp.sum(dvdt**2, axis=-1))
     dt_cour = config.courant * h / jnp.where(vsig_max > 0, vsig_max, 1.0)
     dt_cour = jnp.where(vsig_max > 0, dt_cour, jnp.inf)
@@ -231,8 +256,8 @@ def _derivatives(particles: Particles, config: Config) -> Derivatives:
         dvdt=zero_fixed(dvdt), dBrhodt=zero_fixed(dBrhodt), denergydt=zero_fixed(denergydt),
         dudt=zero_fixed(dudt), drhodt=drhodt, dalphadt=zero_fixed(dalpha),
         dalphaBdt=zero_fixed(dalpha_B), dalphaudt=zero_fixed(dalpha_u),
-        dvdt_tensile=zero_fixed(dvdt_R), dudt_dissipation=zero_fixed(diss.dudt),
-        dudt_heating=zero_fixed(diss.heating),
+        dvdt_tensile=zero_fixed(dvdt_R), dudt_dissipation=zero_fixed(out["dudt_dissipation"]),
+        dudt_heating=zero_fixed(out["heating"]),
         h=h, rho=rho, omega=omega, pressure=P, sound_speed=c, u=u,
         alpha=alpha, alpha_B=alpha_B, alpha_u=alpha_u, gradients=grads, dt=dt,
         neighbours=nlist, overflow=nlist.overflow, density_info=dens.info,

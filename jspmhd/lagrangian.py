@@ -69,7 +69,7 @@ def action(particles: Particles, config: Config) -> Action:
     nlist, pairs, m_b, dens = solve_state_density(particles, config, nlist)
     F = config.kernel.gradient(pairs.r, dens.h[:, None], particles.ndim)
     return Action(
-        particles=particles, config=config, idx=nlist.idx, rho0=dens.rho, h0=dens.h,
+        particles=particles, config=config, idx=nlist.dense(), rho0=dens.rho, h0=dens.h,
         omega0=dens.omega, u0=internal_energy(particles, dens.rho),
         gradW0=F[None] * pairs.rhat, m_b=m_b,
     )
@@ -184,7 +184,7 @@ def _report_arrays(particles: Particles, config: Config) -> dict[str, Array]:
 
         out["rotation_invariance"] = jnp.abs(jax.jvp(rotated, (0.0,), (1.0,))[1]) / scale
     full = _derivatives(particles, config)
-    idx = full.neighbours.idx
+    idx = full.neighbours.dense()
     _, de_total = jax.jvp(
         lambda x, v, brho, en: _state_energy(particles, config, idx, x, v, brho, en),
         (particles.x, particles.v, particles.Brho, particles.energy),

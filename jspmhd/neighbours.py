@@ -64,6 +64,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from ._pairs import materialise
 from ._state import Box
 
 __all__ = [
@@ -103,6 +104,12 @@ class NeighbourCapacity(eqx.Module):
             hold together: the number of candidates tested per particle. None (default)
             means (number of stencil cells) * cell_capacity, which can never overflow
             before ``cell_capacity`` does.
+        tail_rows: the most particles that may have more than ``max_neighbours``
+            neighbours (0, the default: none may). Their neighbours beyond the first
+            ``max_neighbours`` go into ``tail_rows`` extra rows of ``tail_neighbours`` slots,
+            so that ``max_neighbours`` can follow the typical count (a high percentile) and a
+            few crowded particles do not make every row wide.
+        tail_neighbours: the slots of each tail row.
     """
 
     max_neighbours: int = eqx.field(static=True)
@@ -111,15 +118,25 @@ class NeighbourCapacity(eqx.Module):
     support: float = eqx.field(static=True)
     skin: float = eqx.field(static=True)
     stencil_capacity: int | None = eqx.field(static=True)
+    tail_rows: int = eqx.field(static=True)
+    tail_neighbours: int = eqx.field(static=True)
 
     def __init__(self, max_neighbours, cell_capacity, cells_per_axis, support, skin=0.1,
-                 stencil_capacity=None):
+                 stencil_capacity=None, tail_rows=0, tail_neighbours=0):
         self.max_neighbours = int(max_neighbours)
         self.cell_capacity = int(cell_capacity)
         self.cells_per_axis = tuple(int(c) for c in cells_per_axis)
         self.support = float(support)
         self.skin = float(skin)
         self.stencil_capacity = None if stencil_capacity is None else int(stencil_capacity)
+        self.tail_rows = int(tail_rows)
+        self.tail_neighbours = int(tail_neighbours) if self.tail_rows > 0 else 0
+        if self.tail_rows < 0 or self.tail_neighbours < 0 or (
+                self.tail_rows > 0 and self.tail_neighbours < 1):
+            raise ValueError(
+                f"NeighbourCapacity: tail_rows must be >= 0 and tail_neighbours >= 1 where "
+                f"tail_rows > 0, got {self.tail_rows} and {self.tail_neighbours}"
+            )
         if self.max_neighbours < 1 or self.cell_capacity < 1:
             raise ValueError(
                 f"NeighbourCapacity: max_neighbours and cell_capacity must be >= 1, got "
@@ -137,6 +154,11 @@ class NeighbourCapacity(eqx.Module):
         return dataclasses.replace(self, **changes)
 
     @property
+    def total_neighbours(self) -> int:
+        """The most neighbours one particle may have: max_neighbours (+ tail_neighbours)."""
+        return self.max_neighbours + self.tail_neighbours
+
+    @property
     def radius_factor(self) -> float:
         """support * (1 + skin): the search radius in units of h."""
         return self.support * (1.0 + self.skin)
@@ -150,7 +172,8 @@ class NeighbourCapacity(eqx.Module):
         """This capacity with no buffer larger than ``n`` particles need: at most n - 1
         neighbours, n per cell, n candidates (headroom factors on counts near n would otherwise
         grow the buffers without bound)."""
-        limits = {"max_neighbours": max(n - 1, 1), "cell_capacity": n}
+        limits = {"max_neighbours": max(n - 1, 1), "cell_capacity": n, "tail_rows": n,
+                  "tail_neighbours": max(n - 1 - self.max_neighbours, 1)}
         if self.stencil_capacity is not None:
             limits["stencil_capacity"] = n
         return self.replace(**{k: min(getattr(self, k), v) for k, v in limits.items()})
@@ -175,6 +198,11 @@ class NeighbourList(eqx.Module):
         max_candidates: int32 scalar, the largest number of particles in one cell's stencil.
         max_radius: float scalar, the largest search radius support * (1 + skin) * max(h).
         capacity: the `NeighbourCapacity` (static).
+        tail_ids: (tail_rows,) int32, the particles with more than K neighbours (padded
+            with N): tail row j continues row ``tail_ids[j]`` of ``idx``.
+        tail_idx: (tail_rows, tail_neighbours) int32, their further neighbours, padded with
+            N.
+        max_tail_rows: int32 scalar, the number of particles with more than K neighbours.
     """
 
     idx: Array
@@ -185,11 +213,31 @@ class NeighbourList(eqx.Module):
     max_candidates: Array
     max_radius: Array
     capacity: NeighbourCapacity = eqx.field(static=True)
+    tail_ids: Array
+    tail_idx: Array
+    max_tail_rows: Array
 
     @property
     def mask(self) -> Array:
         """(N, K) bool, True on the valid entries of ``idx``."""
         return self.idx < self.idx.shape[0]
+
+    def tail_slot(self) -> Array:
+        """(N,) int32: the tail row of each particle, ``tail_rows`` for those without one."""
+        n, m = self.idx.shape[0], self.tail_ids.shape[0]
+        slots = jnp.full((n + 1,), m, jnp.int32)
+        return slots.at[self.tail_ids].set(jnp.arange(m, dtype=jnp.int32))[:n]
+
+    def dense(self) -> Array:
+        """Every neighbour in one (N, max_neighbours + tail_neighbours) array padded with N:
+        ``idx`` with each particle's tail row appended (the layout of the density solve
+        and of the Lagrangian)."""
+        n, m = self.idx.shape[0], self.tail_ids.shape[0]
+        if m == 0:
+            return self.idx
+        rows = jnp.concatenate([self.tail_idx,
+                                jnp.full((1, self.tail_idx.shape[1]), n, jnp.int32)])
+        return jnp.concatenate([self.idx, rows[self.tail_slot()]], axis=1)
 
 
 # --------------------------------------------------------------------------------------
@@ -272,23 +320,6 @@ def _select_bit(word, rank):
         w = jnp.where(go, w >> jnp.uint32(width), w)
         pos = jnp.where(go, pos + width, pos)
     return pos
-
-
-def _materialise(tree, always_true):
-    """Identity that makes XLA compute ``tree`` once, into buffers.
-
-    Without it XLA:CPU fuses the construction of the small per-cell tables (gathers
-    included) into the per-particle loops that gather from them, recomputing every table
-    entry for each of the particles using it (several times slower). An optimisation barrier
-    does not help (XLA:CPU expands it before fusion), a conditional does: fusion never
-    crosses its boundary. ``always_true`` must be a traced boolean that is True at run time.
-    (Under vmap with a batched predicate the cond becomes a select and the tables may be
-    fused again: still correct, only slower.)
-    """
-    def same(t):  # a second, formally different identity (JAX drops a cond whose branches
-        return jax.tree.map(lambda a: a + jnp.zeros((), a.dtype), t)  # are one jaxpr)
-
-    return jax.lax.cond(always_true, lambda t: t, same, tree)
 
 
 def _append(a, value):
@@ -400,14 +431,14 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         first = jnp.where(tt >= sten_begin[:, j : j + 1], offset[:, j : j + 1], first)
     valid = tt < jnp.minimum(n_cand, t_max)[:, None]
     cand = jnp.where(valid, first + tt, n)  # N: the sentinel
-    cand = _materialise(cand, n_cand[0] >= 0)  # computed once, not in each table below
+    cand = materialise(cand, n_cand[0] >= 0)  # computed once, not in each table below
     # sorted coordinates (one array per axis), radii^2 and ids, with the sentinel entry N
     xs = [_append(xw[:, d][order], jnp.inf) for d in range(ndim)]
     rs = _append(((capacity.radius_factor * h) ** 2)[order], 0.0)
     ids = _append(order, n)
     cand_x = [xs[d][cand] for d in range(ndim)]
     cand_r, cand_id = rs[cand], ids[cand]
-    cand_x, cand_r, cand_id, xs, rs = _materialise(
+    cand_x, cand_r, cand_id, xs, rs = materialise(
         (cand_x, cand_r, cand_id, xs, rs), n_cand[0] >= 0
     )
 
@@ -431,37 +462,57 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
     for q in range(1, per_word):
         words = words | (pieces[..., q] << jnp.uint64(q * chunk))
 
-    # 4. per particle (original order): compaction of the hit bits into K slots
+    # 4. per particle (original order): compaction of the hit bits into K slots, and of the
+    #    rows with more than K neighbours into the tail rows
     words = words[sorted_pos]  # (N, n_words)
     pop = jax.lax.population_count(words).astype(jnp.int32)
     incl = jnp.cumsum(pop, axis=-1)
     total = incl[:, -1]
-    kk = jnp.arange(k_max, dtype=jnp.int32)[None, :]
-    if n_words <= _UNROLL_WORDS:
-        wk = jnp.zeros((n, k_max), jnp.int32)
-        word_k = jnp.broadcast_to(words[:, :1], (n, k_max))
-        before = jnp.zeros((n, k_max), jnp.int32)
-        for w in range(1, n_words):
-            go = kk >= incl[:, w - 1 : w]
-            wk = jnp.where(go, w, wk)
-            word_k = jnp.where(go, words[:, w : w + 1], word_k)
-            before = jnp.where(go, incl[:, w - 1 : w], before)
+
+    def compact(rows_words, rows_pop, rows_incl, rows_cell, first, width):
+        """Slots first .. first + width - 1 of the given rows: neighbour ids, padded with N."""
+        r = rows_words.shape[0]
+        kk = first + jnp.arange(width, dtype=jnp.int32)[None, :]
+        if n_words <= _UNROLL_WORDS:
+            wk = jnp.zeros((r, width), jnp.int32)
+            word_k = jnp.broadcast_to(rows_words[:, :1], (r, width))
+            before = jnp.zeros((r, width), jnp.int32)
+            for w in range(1, n_words):
+                go = kk >= rows_incl[:, w - 1 : w]
+                wk = jnp.where(go, w, wk)
+                word_k = jnp.where(go, rows_words[:, w : w + 1], word_k)
+                before = jnp.where(go, rows_incl[:, w - 1 : w], before)
+        else:
+            # word holding slot k: the number of words whose inclusive prefix is <= k
+            wk = jnp.sum(rows_incl[:, None, :-1] <= kk[:, :, None], axis=-1, dtype=jnp.int32)
+            word_k = jnp.take_along_axis(rows_words, wk, axis=1)
+            before = jnp.take_along_axis(rows_incl - rows_pop, wk, axis=1)
+        bit = _select_bit(word_k, kk - before)
+        flat = jnp.minimum(wk * bits + bit, n_slots - 1)
+        ids = cand_id.reshape(-1)[rows_cell[:, None] * n_slots + flat]
+        return jnp.where(kk < rows_incl[:, -1:], ids, n).astype(jnp.int32)
+
+    idx = compact(words, pop, incl, cell, 0, k_max)
+    m_tail, k_tail = capacity.tail_rows, capacity.tail_neighbours
+    heavy = total > k_max
+    n_heavy = jnp.sum(heavy, dtype=jnp.int32)
+    if m_tail > 0:
+        # the first tail_rows particles with more than max_neighbours neighbours, in order
+        tail_ids = jnp.nonzero(heavy, size=m_tail, fill_value=n)[0].astype(jnp.int32)
+        safe = jnp.minimum(tail_ids, n - 1)
+        tail_idx = compact(words[safe], pop[safe], incl[safe], cell[safe], k_max, k_tail)
+        tail_idx = jnp.where((tail_ids < n)[:, None], tail_idx, n)
     else:
-        # word holding slot k: the number of words whose inclusive prefix is <= k
-        wk = jnp.sum(incl[:, None, :-1] <= kk[:, :, None], axis=-1, dtype=jnp.int32)
-        word_k = jnp.take_along_axis(words, wk, axis=1)
-        before = jnp.take_along_axis(incl - pop, wk, axis=1)
-    bit = _select_bit(word_k, kk - before)
-    flat = jnp.minimum(wk * bits + bit, n_slots - 1)
-    idx = cand_id.reshape(-1)[cell[:, None] * n_slots + flat]
-    idx = jnp.where(kk < total[:, None], idx, n).astype(jnp.int32)
+        tail_ids = jnp.zeros((0,), jnp.int32)
+        tail_idx = jnp.zeros((0, 0), jnp.int32)
 
     max_candidates = jnp.max(n_cand)
     max_count = jnp.max(total)
     max_occupancy = jnp.max(count[:m])
     max_radius = capacity.radius_factor * jnp.max(h)
     overflow = (
-        (max_count > k_max)
+        (max_count > k_max + (k_tail if m_tail > 0 else 0))
+        | ((n_heavy > m_tail) if m_tail > 0 else (max_count > k_max))
         | (max_occupancy > capacity.cell_capacity)
         | (max_candidates > t_max)
         | _overflow_geometry(capacity, box, max_radius)
@@ -475,6 +526,9 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         max_candidates=max_candidates,
         max_radius=max_radius,
         capacity=capacity,
+        tail_ids=tail_ids,
+        tail_idx=tail_idx,
+        max_tail_rows=n_heavy,
     )
 
 
@@ -547,32 +601,64 @@ def _host_counts(cells_per_axis, positions, h, box, factor):
         hit = (r2 < np.maximum(r2_own[a], r2_own[b])) & (a != b)
         neighbours += np.bincount(a[hit], minlength=n)
     return (max(int(counts.max()), 1), max(int(counts[nbr].sum(axis=1).max()), 1),
-            int(neighbours.max()) if n else 0)
+            neighbours)
 
 
 def _round_up(value: int, multiple: int) -> int:
     return -(-value // multiple) * multiple
 
 
-def _sized(cells_per_axis, positions, h, box, support, skin, multiplier, minimum=None):
+def _main_width(counts, multiplier, quantile, n):
+    """(max_neighbours, tail_rows, tail_neighbours) for these neighbour counts: one row width
+    for all (``multiplier`` times the largest count), or, where that saves pair slots, the
+    width of the ``quantile`` count with 10% headroom and tail rows for the crowded few (their
+    number times ``multiplier``, at least N/16, and as wide as the largest count needs)."""
+    top = int(counts.max()) if counts.size else 0
+    full = max(math.ceil(multiplier * top), 1)
+    if quantile is None or counts.size == 0:
+        return full, 0, 0
+    main = max(math.ceil(1.1 * float(np.quantile(counts, quantile))), 1)
+    main = _round_up(main, 4)
+    if full <= main + 4:
+        return full, 0, 0
+    crowded = int(np.sum(counts > main))
+    rows = min(_round_up(max(math.ceil(multiplier * crowded), math.ceil(n / 16), 8), 8), n)
+    width = _round_up(full - main, 4)
+    if main * n + rows * width >= full * n:  # no saving
+        return full, 0, 0
+    return main, rows, width
+
+
+def _sized(cells_per_axis, positions, h, box, support, skin, multiplier, minimum=None,
+           quantile=None):
     """Count the cell and stencil occupancies and the neighbours exactly on this grid (host
     side), then build with those counts times ``multiplier`` (and at least the capacities
-    of ``minimum``, if given)."""
+    of ``minimum``, if given); with ``quantile`` the rows are as wide as that quantile of
+    the counts (plus headroom) and the crowded rest goes into tail rows."""
     x = jnp.asarray(positions)
     h = jnp.asarray(h, dtype=x.dtype)
     probe = NeighbourCapacity(1, 1, cells_per_axis, support, skin)
-    occ, stencil_occ, cnt = _host_counts(cells_per_axis, x, h, box, probe.radius_factor)
-    k = max(math.ceil(multiplier * cnt), 1)
+    occ, stencil_occ, counts = _host_counts(cells_per_axis, x, h, box, probe.radius_factor)
+    n = x.shape[0]
+    k, rows, width = _main_width(counts, multiplier, quantile, n)
     c = math.ceil(multiplier * occ)
     t = math.ceil(multiplier * stencil_occ)
     if minimum is not None:
+        if rows == 0 and minimum.tail_rows > 0:  # keep the tail layout once chosen
+            rows, width = minimum.tail_rows, max(k - minimum.max_neighbours, 4)
+            k = minimum.max_neighbours
         k = max(k, minimum.max_neighbours)
+        if rows > 0:
+            rows = max(rows, minimum.tail_rows)
+            width = max(width, minimum.total_neighbours - k)
+        else:
+            k = max(k, minimum.total_neighbours)
         c = max(c, minimum.cell_capacity)
         t = max(t, minimum.candidates())
     # round up, so that similar states share capacities and hence compiled functions
     k, c, t = _round_up(k, 4), _round_up(c, 2), _round_up(t, 8)
-    cap = NeighbourCapacity(k, c, cells_per_axis, support, skin, stencil_capacity=t).capped(
-        x.shape[0])
+    cap = NeighbourCapacity(k, c, cells_per_axis, support, skin, stencil_capacity=t,
+                            tail_rows=rows, tail_neighbours=width).capped(n)
     cap = cap.replace(stencil_capacity=min(cap.stencil_capacity,
                                            cap.stencil_cells * cap.cell_capacity))
     return build(cap, x, h, box)
@@ -589,6 +675,7 @@ def allocate(
     min_cell_width: float | None = None,
     cell_margin: float = 1.0,
     max_cells: int | None = None,
+    quantile: float | None = 0.95,
 ) -> NeighbourList:
     """Size a neighbour list for these particles and build it (host side, not jit-able).
 
@@ -611,6 +698,9 @@ def allocate(
         cell_margin: factor (>= 1) on the search radius giving the cell width.
         max_cells: upper bound on the number of cells (default max(4 N, 64)); the cells are
             widened until the grid fits.
+        quantile: rows of ``max_neighbours`` slots sized for this quantile of the counts
+            (times 1.1), with tail rows for the particles above it, where that saves pair
+            slots (0.95); None: every row as wide as the largest count needs.
 
     Returns:
         The built `NeighbourList`; ``.capacity`` is what a static config stores. Its
@@ -628,7 +718,7 @@ def allocate(
     radius = float(support) * (1.0 + float(skin)) * float(jnp.max(h))
     width = max(radius * cell_margin, float(min_cell_width or 0.0))
     nc = _grid(box, width, x.shape[0], max_cells)
-    return _sized(nc, x, h, box, support, skin, capacity_multiplier)
+    return _sized(nc, x, h, box, support, skin, capacity_multiplier, quantile=quantile)
 
 
 def reallocate(
@@ -659,10 +749,12 @@ def reallocate(
         c == 1 or radius * (1.0 + 4 * _WIDTH_TOL) < w
         for c, w in zip(cap.cells_per_axis, widths)
     )
+    quantile = 0.95 if cap.tail_rows > 0 else None
     if keep:
         return _sized(cap.cells_per_axis, x, h, box, cap.support, cap.skin,
-                      capacity_multiplier, minimum=cap)
-    return _sized(nc, x, h, box, cap.support, cap.skin, capacity_multiplier)
+                      capacity_multiplier, minimum=cap, quantile=quantile)
+    return _sized(nc, x, h, box, cap.support, cap.skin, capacity_multiplier,
+                  quantile=quantile)
 
 
 # --------------------------------------------------------------------------------------
@@ -713,4 +805,7 @@ def brute_force(positions, smoothing_length, box: Box, *, support: float,
         max_candidates=jnp.asarray(n, dtype=jnp.int32),
         max_radius=max_radius,
         capacity=cap,
+        tail_ids=jnp.zeros((0,), jnp.int32),
+        tail_idx=jnp.zeros((0, 0), jnp.int32),
+        max_tail_rows=jnp.asarray(0, jnp.int32),
     )

@@ -31,7 +31,7 @@ def lattice(box: Box, n_per_axis, *, offset: float = 0.5) -> np.ndarray:
 @eqx.filter_jit
 def _density_pass(capacity, x, m, h, config: Config):
     nl = _nb.build(capacity, x, h, config.box)
-    _, _, dens = density_on_list(x, m, nl.idx, h, config, skin=capacity.skin)
+    _, _, dens = density_on_list(x, m, nl.dense(), h, config, skin=capacity.skin)
     return dens, nl.overflow
 
 

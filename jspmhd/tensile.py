@@ -8,10 +8,13 @@ conserved) and independent of the kernel normalisation.
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
-__all__ = ["tensile_factor"]
+__all__ = ["tensile_factor", "tensile_factor_or_zero"]
 
 
 def tensile_factor(kernel, r: Array, h_a: Array, h_b: Array, hfact, eps, n) -> Array:
@@ -31,3 +34,22 @@ def tensile_factor(kernel, r: Array, h_a: Array, h_b: Array, hfact, eps, n) -> A
     positive = ratio > 0
     safe = jnp.where(positive, ratio, 1.0)
     return jnp.where(positive, eps * safe**n, 0.0)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def tensile_factor_or_zero(kernel, r: Array, h_a: Array, h_b: Array, hfact, eps, n) -> Array:
+    """`tensile_factor`, with the pair arithmetic (a power per pair) skipped where eps = 0.
+
+    Same values as `tensile_factor`; its derivatives are those of `tensile_factor` at every
+    eps, eps = 0 included (dR/deps = (W_ab/W(dp))^n there, so gradient-based tuning can leave
+    eps = 0), because the skip is in the primal computation only.
+    """
+    return jax.lax.cond(jnp.any(eps != 0), lambda: tensile_factor(kernel, r, h_a, h_b, hfact,
+                                                                  eps, n),
+                        lambda: jnp.zeros(jnp.broadcast_shapes(r.shape, jnp.shape(h_a),
+                                                               jnp.shape(h_b)), r.dtype))
+
+
+@tensile_factor_or_zero.defjvp
+def _tensile_factor_jvp(kernel, primals, tangents):
+    return jax.jvp(lambda *a: tensile_factor(kernel, *a), primals, tangents)

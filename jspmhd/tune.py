@@ -299,9 +299,10 @@ def _pair_separations(particles: Particles, config: Config):
     """q_ab = r_ab / hbar_ab over the neighbour list, hbar = (h_a + h_b)/2, and the mask of
     real pairs between free particles: ((N, K), (N, K))."""
     nl = _nb.build(config.neighbours, particles.x, particles.h, config.box)
-    pairs = pair_geometry(particles.x, nl.idx, config.box)
-    hbar = 0.5 * (particles.h[:, None] + gather(particles.h, nl.idx))
-    keep = pairs.mask & ~particles.fixed[:, None] & ~gather(particles.fixed, nl.idx)
+    idx = nl.dense()
+    pairs = pair_geometry(particles.x, idx, config.box)
+    hbar = 0.5 * (particles.h[:, None] + gather(particles.h, idx))
+    keep = pairs.mask & ~particles.fixed[:, None] & ~gather(particles.fixed, idx)
     return pairs.r / hbar, keep
 
 

@@ -52,8 +52,8 @@ def _density_of_positions(p, cfg):
     nl = jspmhd.neighbours.build(cfg.neighbours, p.x, p.h, cfg.box)
 
     def rho_of(x):
-        pairs = pair_geometry(x, nl.idx, cfg.box)
-        m_b = jnp.where(pairs.mask, gather(p.m, nl.idx), 0.0)
+        pairs = pair_geometry(x, nl.dense(), cfg.box)
+        m_b = jnp.where(pairs.mask, gather(p.m, nl.dense()), 0.0)
         return density(cfg.kernel, p.ndim, pairs.r, p.m, m_b, cfg.hfact, p.h,
                        p.h * (1 + cfg.neighbours.skin), tolerance=1e-13,
                        max_iterations=50).rho

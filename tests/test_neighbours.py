@@ -71,7 +71,7 @@ def make_case(ndim, periodic, dist, n, seed):
 
 
 def row_sets(nlist):
-    idx = np.asarray(nlist.idx)
+    idx = np.asarray(nlist.dense())
     n = idx.shape[0]
     return [tuple(sorted(r[r < n].tolist())) for r in idx]
 
@@ -88,14 +88,19 @@ def assert_matches_brute_force(nlist, x, h, box):
 
 
 def assert_well_formed(nlist):
-    idx = np.asarray(nlist.idx)
+    assert nlist.idx.shape[1] == nlist.capacity.max_neighbours
+    assert nlist.tail_idx.shape == (nlist.capacity.tail_rows, nlist.capacity.tail_neighbours)
+    idx = np.asarray(nlist.dense())
     n, k = idx.shape
     assert idx.dtype == np.int32
-    assert k == nlist.capacity.max_neighbours
+    assert k == nlist.capacity.total_neighbours
     assert ((idx >= 0) & (idx <= n)).all()
     valid = idx < n
     # padding only at the end of each row, no self pairs, no duplicates
-    assert (valid.sum(1) == np.minimum(np.asarray(nlist.count), k)).all()
+    count, k1 = np.asarray(nlist.count), nlist.capacity.max_neighbours
+    has_tail = np.asarray(nlist.tail_slot()) < nlist.capacity.tail_rows
+    held = np.minimum(count, k1) + has_tail * np.clip(count - k1, 0, k - k1)
+    assert (valid.sum(1) == held).all()
     assert (valid == (np.arange(k)[None, :] < valid.sum(1)[:, None])).all()
     assert not (idx == np.arange(n)[:, None]).any()
     for row in idx:
@@ -162,7 +167,7 @@ def clump2d():
 
 def test_overflow_max_neighbours(clump2d):
     x, h, box, nl = clump2d
-    cap = nl.capacity.replace(max_neighbours=int(nl.max_count) - 1)
+    cap = nl.capacity.replace(max_neighbours=int(nl.max_count) - 1, tail_rows=0)
     small = nb.build(cap, x, h, box)
     assert bool(small.overflow)
     assert int(small.max_count) == int(nl.max_count)  # the true count is still reported
@@ -172,6 +177,42 @@ def test_overflow_max_neighbours(clump2d):
     big = nb.reallocate(small, x, h, box)
     assert big.capacity.max_neighbours > cap.max_neighbours
     assert_matches_brute_force(big, x, h, box)
+
+
+def test_tail_rows_hold_the_crowded_particles(clump2d):
+    x, h, box, nl = clump2d
+    cap = nl.capacity
+    counts = np.asarray(nl.count)
+    # the clump: rows sized for the typical count, the crowded rest in tail rows
+    assert cap.tail_rows > 0 and cap.max_neighbours < counts.max()
+    heavy = np.flatnonzero(counts > cap.max_neighbours)
+    assert int(nl.max_tail_rows) == len(heavy) > 0
+    ids = np.asarray(nl.tail_ids)
+    np.testing.assert_array_equal(ids[: len(heavy)], heavy)
+    assert (ids[len(heavy):] == len(x)).all()
+    slot = np.asarray(nl.tail_slot())
+    assert (slot[heavy] == np.arange(len(heavy))).all()
+    assert (np.delete(slot, heavy) == cap.tail_rows).all()
+    # fewer pair slots than one width for all
+    wide = nb.allocate(x, h, box, support=SUPPORT, quantile=None).capacity
+    assert wide.tail_rows == 0 and wide.max_neighbours >= counts.max()
+    assert cap.max_neighbours * len(x) + cap.tail_rows * cap.tail_neighbours < \
+        wide.max_neighbours * len(x)
+
+
+def test_overflow_tail_rows(clump2d):
+    x, h, box, nl = clump2d
+    n_heavy = int(nl.max_tail_rows)
+    small = nb.build(nl.capacity.replace(tail_rows=n_heavy - 1), x, h, box)
+    assert bool(small.overflow)
+    assert int(small.max_tail_rows) == n_heavy
+    narrow = nb.build(nl.capacity.replace(
+        tail_neighbours=int(nl.max_count) - nl.capacity.max_neighbours - 1), x, h, box)
+    assert bool(narrow.overflow)
+    for bad in (small, narrow):  # the rows held are true neighbours
+        assert all(set(r) <= set(f) for r, f in zip(row_sets(bad), row_sets(nl)))
+        big = nb.reallocate(bad, x, h, box)
+        assert_matches_brute_force(big, x, h, box)
 
 
 def test_overflow_cell_capacity(clump2d):
@@ -249,7 +290,12 @@ def test_lattice_neighbour_count_2d(lattice2d):
     x, h, box, nl = lattice2d
     # search radius 2.64 dx: 20 lattice neighbours each
     assert (np.asarray(nl.count) == 20).all()
-    assert nl.capacity.max_neighbours == 32  # 1.5 x 20, rounded up to a multiple of 4
+    # rows for the 95% quantile (20) plus 10%, rounded up to a multiple of 4; tail rows for
+    # up to N/16 particles with up to 1.5 x 20 neighbours
+    cap = nl.capacity
+    assert (cap.max_neighbours, cap.tail_rows, cap.tail_neighbours) == (24, 40, 8)
+    wide = nb.allocate(x, h, box, support=SUPPORT, quantile=None).capacity
+    assert (wide.max_neighbours, wide.tail_rows) == (32, 0)  # 1.5 x 20 rounded up
 
 
 def test_jit_and_vmap(lattice2d):
