@@ -23,6 +23,33 @@ if "ynn_fusion" not in os.environ.get("XLA_FLAGS", "") and os.environ.get(
         os.environ.get("XLA_FLAGS", "") + " --xla_cpu_experimental_ynn_fusion_type="
     ).strip()
 
+
+
+def _enable_compilation_cache() -> None:
+    """JAX's persistent compilation cache in the user's cache directory, so that a second
+    process (a rerun, the next notebook session) loads the compiled steps instead of
+    compiling them again: ``$JSPMHD_CACHE_DIR``, else ``$XDG_CACHE_HOME/jspmhd/xla``, else
+    ``~/.cache/jspmhd/xla``. Opt out with ``JSPMHD_COMPILATION_CACHE=0``; a cache directory
+    the user configured in JAX is left as it is."""
+    if os.environ.get("JSPMHD_COMPILATION_CACHE", "1").lower() in ("0", "off", "no", "false"):
+        return
+    if jax.config.jax_compilation_cache_dir:
+        return
+    path = os.environ.get("JSPMHD_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"),
+        "jspmhd", "xla")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:  # read-only home: run without the cache
+        return
+    jax.config.update("jax_compilation_cache_dir", path)
+    # every compiled function, the small ones of a problem setup included
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+_enable_compilation_cache()
+
 from . import (  # noqa: E402
     density,
     dissipation,

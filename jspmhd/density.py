@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
-from ._pairs import gather, pair_geometry
+from ._pairs import block_pairs, gather, pair_geometry
 from .kernels import AbstractKernel
 
 __all__ = [
@@ -26,41 +26,72 @@ __all__ = [
     "DensityResult",
     "density",
     "density_on_list",
+    "density_on_rows",
+    "PairRows",
 ]
 
 
-def _residual(kernel, ndim, r, m, m_b, hfact, h):
+class PairRows(eqx.Module):
+    """The separations and neighbour masses of every pair of a neighbour list: the main rows
+    (N, K) and the tail rows (M, K2) of the particles with more neighbours than K (see
+    `jspmhd.neighbours.NeighbourList`). Sums over a particle's neighbours add its tail row.
+
+    Attributes: r, m_b (N, K); tail_r, tail_m_b (M, K2); tail_ids (M,) int (padded with N);
+    tail_slot (N,) int (M where a particle has no tail row).
+    """
+
+    r: Array
+    m_b: Array
+    tail_r: Array
+    tail_m_b: Array
+    tail_ids: Array
+    tail_slot: Array
+
+    @classmethod
+    def dense(cls, r: Array, m_b: Array) -> PairRows:
+        """Rows without a tail: r and m_b (N, K)."""
+        n = r.shape[0]
+        return cls(r=r, m_b=m_b, tail_r=jnp.zeros((0, 0), r.dtype),
+                   tail_m_b=jnp.zeros((0, 0), m_b.dtype), tail_ids=jnp.zeros((0,), jnp.int32),
+                   tail_slot=jnp.zeros((n,), jnp.int32))
+
+    def sum(self, f, h: Array) -> Array:
+        """sum_b m_b f(r_ab, h_a) per particle a, (N,); f broadcasts (rows, K) with (rows, 1)."""
+        total = jnp.sum(self.m_b * f(self.r, h[:, None]), axis=-1)
+        if self.tail_ids.shape[0] == 0:
+            return total
+        h_t = h[jnp.minimum(self.tail_ids, h.shape[0] - 1)]
+        tail = jnp.sum(self.tail_m_b * f(self.tail_r, h_t[:, None]), axis=-1)
+        return total + jnp.concatenate([tail, jnp.zeros((1,), tail.dtype)])[self.tail_slot]
+
+
+def _rows(r, m_b) -> PairRows:
+    return r if isinstance(r, PairRows) else PairRows.dense(r, m_b)
+
+
+def _residual(kernel, ndim, rows, m, hfact, h):
     """f(h) = m (hfact/h)^nu - sum_b m_b W(r, h) - m W(0, h), (N,)."""
     w_self = kernel.value(jnp.zeros_like(h), h, ndim)
-    rho_sum = m * w_self + jnp.sum(m_b * kernel.value(r, h[:, None], ndim), axis=-1)
+    rho_sum = m * w_self + rows.sum(lambda r, hh: kernel.value(r, hh, ndim), h)
     return m * (hfact / h) ** ndim - rho_sum
 
 
-def _residual_dh(kernel, ndim, r, m, m_b, hfact, h):
+def _residual_dh(kernel, ndim, rows, m, hfact, h):
     """df/dh, (N,) (f_a depends on h_a only)."""
     dw_self = kernel.dh(jnp.zeros_like(h), h, ndim)
-    drho = m * dw_self + jnp.sum(m_b * kernel.dh(r, h[:, None], ndim), axis=-1)
+    drho = m * dw_self + rows.sum(lambda r, hh: kernel.dh(r, hh, ndim), h)
     return -ndim * m * (hfact / h) ** ndim / h - drho
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3))
-def solve_smoothing_length(
-    kernel: AbstractKernel,
-    ndim: int,
-    tolerance: float,
-    max_iterations: int,
-    r: Array,
-    m: Array,
-    m_b: Array,
-    hfact: Array,
-    h0: Array,
-    h_upper: Array,
-):
+def solve_smoothing_length(kernel: AbstractKernel, ndim: int, tolerance: float,
+                           max_iterations: int, r, m: Array, m_b, hfact: Array, h0: Array,
+                           h_upper: Array):
     """Solve for h by Newton-Raphson.
 
     Args:
         kernel, ndim, tolerance, max_iterations: static settings.
-        r: pair separations (N, K) from the neighbour list.
+        r: pair separations (N, K) from the neighbour list, or a `PairRows` (main and tail
+            rows; ``m_b`` is then ignored).
         m: masses (N,); m_b: neighbour masses (N, K), zero for padding.
         hfact: scalar.
         h0: initial guess (N,).
@@ -70,11 +101,17 @@ def solve_smoothing_length(
         (h (N,), info (3,)): info = (iterations, max relative change of the last step,
         1.0 if some h sits at ``h_upper`` (the list must be rebuilt) else 0.0).
     """
+    return _solve(kernel, ndim, tolerance, max_iterations, _rows(r, m_b), m, hfact, h0,
+                  h_upper)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3))
+def _solve(kernel, ndim, tolerance, max_iterations, rows, m, hfact, h0, h_upper):
     h0 = jnp.minimum(h0, h_upper)
 
     def step(h):
-        f = _residual(kernel, ndim, r, m, m_b, hfact, h)
-        df = _residual_dh(kernel, ndim, r, m, m_b, hfact, h)
+        f = _residual(kernel, ndim, rows, m, hfact, h)
+        df = _residual_dh(kernel, ndim, rows, m, hfact, h)
         safe = jnp.where(df < 0, df, -1.0)
         h_new = jnp.where(df < 0, h - f / safe, 1.2 * h)  # f' >= 0: not Newton-safe, grow
         h_new = jnp.clip(h_new, 0.7 * h, 1.3 * h)  # damp wild steps
@@ -100,27 +137,23 @@ def solve_smoothing_length(
     return h, info
 
 
-@solve_smoothing_length.defjvp
+@_solve.defjvp
 def _solve_jvp(kernel, ndim, tolerance, max_iterations, primals, tangents):
-    r, m, m_b, hfact, h0, h_upper = primals
-    dr, dm, dm_b, dhfact, _, _ = tangents
-    h, info = solve_smoothing_length(
-        kernel, ndim, tolerance, max_iterations, r, m, m_b, hfact, h0, h_upper
-    )
-    dfdh = _residual_dh(kernel, ndim, r, m, m_b, hfact, h)
-    _, df = jax.jvp(
-        lambda r_, m_, mb_, hf_: _residual(kernel, ndim, r_, m_, mb_, hf_, h),
-        (r, m, m_b, hfact),
-        (dr, dm, dm_b, dhfact),
-    )
+    rows, m, hfact, h0, h_upper = primals
+    drows, dm, dhfact, _, _ = tangents
+    h, info = _solve(kernel, ndim, tolerance, max_iterations, rows, m, hfact, h0, h_upper)
+    dfdh = _residual_dh(kernel, ndim, rows, m, hfact, h)
+    _, df = jax.jvp(lambda rows_, m_, hf_: _residual(kernel, ndim, rows_, m_, hf_, h),
+                    (rows, m, hfact), (drows, dm, dhfact))
     dh = -df / dfdh
     return (h, info), (dh, jnp.zeros_like(info))
 
 
 def density_sum(kernel, ndim, r, m, m_b, h):
-    """rho_a = sum_b m_b W(r_ab, h_a) including self (eq. 12), (N,)."""
+    """rho_a = sum_b m_b W(r_ab, h_a) including self (eq. 12), (N,). r, m_b as in
+    `solve_smoothing_length`."""
     w_self = kernel.value(jnp.zeros_like(h), h, ndim)
-    return m * w_self + jnp.sum(m_b * kernel.value(r, h[:, None], ndim), axis=-1)
+    return m * w_self + _rows(r, m_b).sum(lambda rr, hh: kernel.value(rr, hh, ndim), h)
 
 
 class DensityResult(eqx.Module):
@@ -135,14 +168,16 @@ class DensityResult(eqx.Module):
 def density(kernel, ndim, r, m, m_b, hfact, h0, h_upper, *, tolerance, max_iterations):
     """Solve h, then rho (eq. 12) and Omega_a = 1 + h_a/(nu rho_a) sum_b m_b dW_ab/dh_a.
 
-    Args: as `solve_smoothing_length`. Returns: `DensityResult`.
+    Args: as `solve_smoothing_length` (r an (N, K) array or a `PairRows`). Returns:
+    `DensityResult`.
     """
+    rows = _rows(r, m_b)
     h, info = solve_smoothing_length(
-        kernel, ndim, tolerance, max_iterations, r, m, m_b, hfact, h0, h_upper
+        kernel, ndim, tolerance, max_iterations, rows, m, None, hfact, h0, h_upper
     )
-    rho = density_sum(kernel, ndim, r, m, m_b, h)
+    rho = density_sum(kernel, ndim, rows, m, None, h)
     dw_self = kernel.dh(jnp.zeros_like(h), h, ndim)
-    drho_dh = m * dw_self + jnp.sum(m_b * kernel.dh(r, h[:, None], ndim), axis=-1)
+    drho_dh = m * dw_self + rows.sum(lambda rr, hh: kernel.dh(rr, hh, ndim), h)
     omega = 1.0 + h / (ndim * rho) * drho_dh
     return DensityResult(h=h, rho=rho, omega=omega, info=info)
 
@@ -167,3 +202,25 @@ def density_on_list(x: Array, m: Array, idx: Array, h0: Array, config, *, skin=N
                      h0 * (1.0 + skin), tolerance=config.density_tolerance,
                      max_iterations=config.max_density_iterations)
     return pairs, m_b, result
+
+
+def density_on_rows(x: Array, m: Array, nlist, h0: Array, config, *, skin=None):
+    """The h/rho solve of positions on a `jspmhd.neighbours.NeighbourList`, main and tail rows
+    (no pair is evaluated for the padding of the narrower main rows).
+
+    Args: as `density_on_list`, with the list instead of its indices.
+
+    Returns: the `DensityResult`.
+    """
+    skin = config.neighbours.skin if skin is None else skin
+    main = pair_geometry(x, nlist.idx, config.box)
+    r_t, mb_t = jnp.zeros((0, 0), x.dtype), jnp.zeros((0, 0), m.dtype)
+    if nlist.tail_ids.shape[0]:
+        n = x.shape[0]
+        tail = block_pairs(x[jnp.minimum(nlist.tail_ids, n - 1)], x, nlist.tail_idx, config.box)
+        r_t, mb_t = tail.r, jnp.where(tail.mask, gather(m, nlist.tail_idx), 0.0)
+    rows = PairRows(r=main.r, m_b=jnp.where(main.mask, gather(m, nlist.idx), 0.0), tail_r=r_t,
+                    tail_m_b=mb_t, tail_ids=nlist.tail_ids, tail_slot=nlist.tail_slot())
+    return density(config.kernel, config.box.ndim, rows, m, None, config.hfact, h0,
+                   h0 * (1.0 + skin), tolerance=config.density_tolerance,
+                   max_iterations=config.max_density_iterations)

@@ -20,7 +20,7 @@ from . import neighbours as _nb
 from ._config import Config
 from ._pairs import Pairs, as_columns, dot, gather, gather_vector, safe_sqrt
 from ._state import Particles
-from .density import DensityResult, density_on_list
+from .density import DensityResult, density_on_list, density_on_rows
 from .dissipation import dissipation_rates, fast_speed_along
 from .energy import thermal_energy_rate, total_energy_rate
 from .gradients import Gradients, gradient_estimates
@@ -97,51 +97,66 @@ def internal_energy(particles: Particles, rho: Array) -> Array:
     )
 
 
-def solve_state_density(
-    particles, config, nlist
-) -> tuple[_nb.NeighbourList, Pairs, Array,
-                                                       DensityResult]:
-    """Neighbour list, pair geometry, neighbour masses and the h/rho solve of a state, with one
-    rebuild of the list (inside ``lax.cond``) if h outgrows its skin."""
-    cap = config.neighbours
-    x, m = particles.x, particles.m
-
-    def attempt(nl, h0):
-        return (nl, *density_on_list(x, m, nl.dense(), h0, config))
-
+def _with_rebuild(particles, config, nlist, attempt):
+    """``attempt(nlist, h0)``, and once more on a list rebuilt for its h (inside
+    ``lax.cond``) if h outgrew the skin; attempt returns a tuple whose last entry is the
+    `DensityResult`."""
     first = attempt(nlist, particles.h)
 
     def rebuild(state):
-        h = jax.lax.stop_gradient(state[3].h)
-        return attempt(_nb.build(cap, x, h, config.box), h)
+        h = jax.lax.stop_gradient(state[-1].h)
+        return attempt(_nb.build(config.neighbours, particles.x, h, config.box), h)
 
-    return jax.lax.cond(first[3].info[2] > 0, rebuild, lambda s: s, first)
+    return jax.lax.cond(first[-1].info[2] > 0, rebuild, lambda s: s, first)
 
 
-def _derivatives(particles: Particles, config: Config) -> Derivatives:
+def solve_state_density(
+    particles, config, nlist
+) -> tuple[_nb.NeighbourList, Pairs, Array, DensityResult]:
+    """Neighbour list, pair geometry, neighbour masses and the h/rho solve of a state on the
+    dense list (`NeighbourList.dense`, the layout of the Lagrangian), with one rebuild of
+    the list (inside ``lax.cond``) if h outgrows its skin."""
+    x, m = particles.x, particles.m
+    return _with_rebuild(particles, config, nlist,
+                         lambda nl, h0: (nl, *density_on_list(x, m, nl.dense(), h0, config)))
+
+
+def _solved_state(particles: Particles, config: Config) -> dict:
+    """Stage 1 of an evaluation: neighbour list, h and rho (with the convergence check), and
+    the per-particle quantities the pair passes use (a dict of (N,) / (N, 3) arrays, plus
+    ``nlist`` and ``density``)."""
     cap = config.neighbours
-    kernel, box, ndim = config.kernel, config.box, particles.ndim
-    nlist = _nb.build(cap, particles.x, particles.h, box)
-    nlist, pairs, m_b, dens = solve_state_density(particles, config, nlist)
-    tol = config.density_tolerance
+    nlist = _nb.build(cap, particles.x, particles.h, config.box)
+    x, m = particles.x, particles.m
+    nlist, dens = _with_rebuild(particles, config, nlist,
+                                lambda nl, h0: (nl, density_on_rows(x, m, nl, h0, config)))
     h = dens.h
     if config.checks == "raise":
         h = eqx.error_if(
             h,
-            (dens.info[1] > tol) & ~nlist.overflow,
+            (dens.info[1] > config.density_tolerance) & ~nlist.overflow,
             "density: the smoothing-length iteration did not converge (h = hfact "
             "(m/rho)^(1/ndim) has no solution within the iteration limit; check masses and "
             "positions)",
         )
     rho, omega = dens.rho, dens.omega
-    idx = nlist.idx
-    v, Brho = particles.v, particles.Brho
-    B = Brho * rho[:, None]
+    B = particles.Brho * rho[:, None]
     u = internal_energy(particles, rho)
-    P = config.eos.pressure(rho, u)
-    c = config.eos.sound_speed(rho, u)
-    inv_h, inv_omega, coef = 1.0 / h, 1.0 / omega, 1.0 / (omega * rho**2)
-    n_blocks = _blocks.block_count(particles.n, idx.shape[1], config.block_size)
+    return dict(nlist=nlist, density=dens, h=h, rho=rho, omega=omega, v=particles.v, B=B, u=u,
+                P=config.eos.pressure(rho, u), c=config.eos.sound_speed(rho, u),
+                inv_h=1.0 / h, inv_omega=1.0 / omega, coef=1.0 / (omega * rho**2))
+
+
+def _n_blocks(particles: Particles, st: dict, config: Config) -> int:
+    return _blocks.block_count(particles.n, st["nlist"].idx.shape[1], config.block_size)
+
+
+def _gradient_pass(particles: Particles, config: Config, st: dict):
+    """Stage 2: the SPH gradient estimates (pair pass) and the switches.
+
+    Returns: (`Gradients`, `SwitchInputs`, (alpha, alpha_B, alpha_u), their rates)."""
+    kernel, box, ndim = config.kernel, config.box, particles.ndim
+    v, B, u, rho, h, c = st["v"], st["B"], st["u"], st["rho"], st["h"], st["c"]
 
     # pass 1: SPH gradient estimates for the switches
     def gradient_block(pairs, a):
@@ -153,8 +168,9 @@ def _derivatives(particles: Particles, config: Config) -> Derivatives:
                                   a["u"], gather(u, pairs.idx), a["rho"],
                                   gather(rho, pairs.idx), a["omega"])
 
-    own = dict(v=v, B=B, u=u, rho=rho, omega=omega, inv_h=inv_h)
-    grads = _blocks.map_rows(gradient_block, particles.x, nlist, box, own, n_blocks)
+    own = {k: st[k] for k in ("v", "B", "u", "rho", "omega", "inv_h")}
+    grads = _blocks.map_rows(gradient_block, particles.x, st["nlist"], box, own,
+                             _n_blocks(particles, st, config))
     Bmag = safe_sqrt(jnp.sum(B**2, axis=-1))
     inputs = SwitchInputs(
         h=h, rho=rho, u=u, sound_speed=c, fast_speed=jnp.sqrt(c**2 + Bmag**2 / rho),
@@ -164,6 +180,18 @@ def _derivatives(particles: Particles, config: Config) -> Derivatives:
     alpha, dalpha = config.viscosity.evaluate(particles.alpha, inputs)
     alpha_B, dalpha_B = config.resistivity.evaluate(particles.alpha_B, inputs)
     alpha_u, dalpha_u = config.conductivity.evaluate(particles.alpha_u, inputs)
+
+    return grads, inputs, (alpha, alpha_B, alpha_u), (dalpha, dalpha_B, dalpha_u)
+
+
+def _force_pass(particles: Particles, config: Config, st: dict, alphas) -> dict:
+    """Stage 3: the pair pass of the rates. Returns a dict of (N, 3) / (N,) arrays: dvdt,
+    dBrhodt, dvdt_R, dudt, dedt, drhodt, dudt_dissipation, heating, vsig_max."""
+    kernel, box, ndim = config.kernel, config.box, particles.ndim
+    v, B = st["v"], st["B"]
+    P, c, u, rho, h, inv_h, inv_omega, coef = (
+        st[k] for k in ("P", "c", "u", "rho", "h", "inv_h", "inv_omega", "coef"))
+    alpha, alpha_B, alpha_u = alphas
 
     # pass 2: momentum (13), induction (17), energy (16) / thermal, tensile correction
     # (14-15), dissipation and the signal speeds of the time step
@@ -226,14 +254,26 @@ def _derivatives(particles: Particles, config: Config) -> Derivatives:
                     drhodt=drhodt, dudt_dissipation=diss.dudt, heating=diss.heating,
                     vsig_max=jnp.max(vsig, axis=1))
 
-    own = dict(v=v, B=B, P=P, c=c, u=u, rho=rho, h=h, inv_h=inv_h, inv_omega=inv_omega,
-               coef=coef, omega=omega, alpha=alpha, alpha_B=alpha_B, alpha_u=alpha_u)
+    own = {k: st[k] for k in ("v", "B", "P", "c", "u", "rho", "h", "inv_h", "inv_omega",
+                              "coef", "omega")}
+    own.update(alpha=alpha, alpha_B=alpha_B, alpha_u=alpha_u)
     def combine(main, tail):
         out = jax.tree.map(jnp.add, main, tail)
         out["vsig_max"] = jnp.maximum(main["vsig_max"], tail["vsig_max"])
         return out
 
-    out = _blocks.map_rows(force_block, particles.x, nlist, box, own, n_blocks, combine)
+    return _blocks.map_rows(force_block, particles.x, st["nlist"], box, own,
+                            _n_blocks(particles, st, config), combine)
+
+
+def _derivatives(particles: Particles, config: Config) -> Derivatives:
+    st = _solved_state(particles, config)
+    grads, inputs, alphas, rates = _gradient_pass(particles, config, st)
+    alpha, alpha_B, alpha_u = alphas
+    dalpha, dalpha_B, dalpha_u = rates
+    out = _force_pass(particles, config, st, alphas)
+    h, rho, omega, P, c, u = (st[k] for k in ("h", "rho", "omega", "P", "c", "u"))
+    nlist, dens = st["nlist"], st["density"]
     dvdt, dBrhodt, dvdt_R, dudt, dedt = (out[k] for k in ("dvdt", "dBrhodt", "dvdt_R", "dudt",
                                                           "dedt"))
     drhodt = out["drhodt"]

@@ -72,6 +72,7 @@ __all__ = [
     "NeighbourList",
     "allocate",
     "brute_force",
+    "size",
     "build",
     "reallocate",
     "update",
@@ -629,12 +630,12 @@ def _main_width(counts, multiplier, quantile, n):
     return main, rows, width
 
 
-def _sized(cells_per_axis, positions, h, box, support, skin, multiplier, minimum=None,
+def _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier, minimum=None,
            quantile=None):
     """Count the cell and stencil occupancies and the neighbours exactly on this grid (host
-    side), then build with those counts times ``multiplier`` (and at least the capacities
-    of ``minimum``, if given); with ``quantile`` the rows are as wide as that quantile of
-    the counts (plus headroom) and the crowded rest goes into tail rows."""
+    side, numpy): the capacity with those counts times ``multiplier`` (and at least the
+    capacities of ``minimum``, if given); with ``quantile`` the rows are as wide as that
+    quantile of the counts (plus headroom) and the crowded rest goes into tail rows."""
     x = jnp.asarray(positions)
     h = jnp.asarray(h, dtype=x.dtype)
     probe = NeighbourCapacity(1, 1, cells_per_axis, support, skin)
@@ -659,12 +660,20 @@ def _sized(cells_per_axis, positions, h, box, support, skin, multiplier, minimum
     k, c, t = _round_up(k, 4), _round_up(c, 2), _round_up(t, 8)
     cap = NeighbourCapacity(k, c, cells_per_axis, support, skin, stencil_capacity=t,
                             tail_rows=rows, tail_neighbours=width).capped(n)
-    cap = cap.replace(stencil_capacity=min(cap.stencil_capacity,
-                                           cap.stencil_cells * cap.cell_capacity))
-    return build(cap, x, h, box)
+    return cap.replace(stencil_capacity=min(cap.stencil_capacity,
+                                            cap.stencil_cells * cap.cell_capacity))
 
 
-def allocate(
+def _sized(cells_per_axis, positions, h, box, support, skin, multiplier, minimum=None,
+           quantile=None):
+    """`_sized_capacity`, then the list built with it."""
+    cap = _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier,
+                          minimum, quantile)
+    return build(cap, jnp.asarray(positions), jnp.asarray(h, dtype=jnp.asarray(positions).dtype),
+                 box)
+
+
+def size(
     positions,
     smoothing_length,
     box: Box,
@@ -676,8 +685,9 @@ def allocate(
     cell_margin: float = 1.0,
     max_cells: int | None = None,
     quantile: float | None = 0.95,
-) -> NeighbourList:
-    """Size a neighbour list for these particles and build it (host side, not jit-able).
+) -> NeighbourCapacity:
+    """The `NeighbourCapacity` of a neighbour list for these particles (host side, numpy;
+    nothing is compiled). `allocate` is this and `build`.
 
     The cell width along every axis is at least ``cell_margin * support * (1 + skin) *
     max(h)`` (and at least ``min_cell_width`` if given); the grid is then rounded down to a
@@ -703,11 +713,10 @@ def allocate(
             slots (0.95); None: every row as wide as the largest count needs.
 
     Returns:
-        The built `NeighbourList`; ``.capacity`` is what a static config stores. Its
-        ``overflow`` is True only if the periodic box is shorter than twice the search radius.
+        The `NeighbourCapacity` (what a static config stores).
     """
-    x = jnp.asarray(positions)
-    h = jnp.asarray(smoothing_length, dtype=x.dtype)
+    x = np.asarray(positions)
+    h = np.asarray(smoothing_length, dtype=x.dtype)
     if x.ndim != 2 or x.shape[1] != box.ndim or h.shape != (x.shape[0],):
         raise ValueError(
             f"neighbours: positions must be (N, {box.ndim}) and h (N,), got {x.shape} and "
@@ -715,10 +724,25 @@ def allocate(
         )
     if capacity_multiplier < 1.0 or cell_margin < 1.0:
         raise ValueError("neighbours: capacity_multiplier and cell_margin must be >= 1")
-    radius = float(support) * (1.0 + float(skin)) * float(jnp.max(h))
+    radius = float(support) * (1.0 + float(skin)) * float(np.max(h))
     width = max(radius * cell_margin, float(min_cell_width or 0.0))
     nc = _grid(box, width, x.shape[0], max_cells)
-    return _sized(nc, x, h, box, support, skin, capacity_multiplier, quantile=quantile)
+    return _sized_capacity(nc, x, h, box, support, skin, capacity_multiplier,
+                           quantile=quantile)
+
+
+def allocate(positions, smoothing_length, box: Box, *, support: float,
+             **kwargs) -> NeighbourList:
+    """Size a neighbour list for these particles (`size`, same keyword arguments) and build
+    it (host side, not jit-able).
+
+    Returns:
+        The built `NeighbourList`; ``.capacity`` is what a static config stores. Its
+        ``overflow`` is True only if the periodic box is shorter than twice the search radius.
+    """
+    cap = size(positions, smoothing_length, box, support=support, **kwargs)
+    x = jnp.asarray(positions)
+    return build(cap, x, jnp.asarray(smoothing_length, dtype=x.dtype), box)
 
 
 def reallocate(

@@ -28,6 +28,9 @@ def lattice(box: Box, n_per_axis, *, offset: float = 0.5) -> np.ndarray:
     return np.stack([g.ravel() for g in grid], axis=-1)
 
 
+_SETUP_SKIN = 0.5
+
+
 @eqx.filter_jit
 def _density_pass(capacity, x, m, h, config: Config):
     nl = _nb.build(capacity, x, h, config.box)
@@ -46,8 +49,15 @@ def solve_density(x, m, h, config: Config):
     kernel, box = config.kernel, config.box
     cfg = config.replace(neighbours=None)
     for _ in range(20):
-        box.check_support(kernel.support * float(jnp.max(h)) * 1.1)
-        capacity = _nb.allocate(x, h, box, support=kernel.support).capacity
+        support = kernel.support * float(jnp.max(h))
+        box.check_support(support * 1.1)
+        # as wide as the box allows, up to _SETUP_SKIN
+        periodic = [float(L) for L, p in zip(np.asarray(box.size), box.periodic) if p]
+        room = min(periodic) / (2.0 * support) - 1.0 if periodic else _SETUP_SKIN
+        skin = float(np.clip(0.9 * room, 0.1, _SETUP_SKIN))
+        # a wide skin: h may double in one pass (a first guess far from the solution
+        # converges in one or two passes instead of creeping up by the run's skin)
+        capacity = _nb.size(x, h, box, support=kernel.support, skin=skin, quantile=None)
         dens, overflow = _density_pass(capacity, x, m, h, cfg)
         h = dens.h
         if float(dens.info[2]) == 0.0 and not bool(overflow):
@@ -59,7 +69,7 @@ def solve_density(x, m, h, config: Config):
                            f"(last relative change {float(dens.info[1]):.2e})")
     # headroom for an evolving flow: cells 25% wider than the search radius (h may grow
     # that much before the grid must be rebuilt) and 1.5x the counted neighbours
-    capacity = _nb.allocate(x, h, box, support=kernel.support, cell_margin=1.25).capacity
+    capacity = _nb.size(x, h, box, support=kernel.support, cell_margin=1.25)
     return dens.h, dens.rho, dens.omega, capacity
 
 
@@ -88,32 +98,35 @@ def make_particles(
 
     Returns: (particles, config with ``neighbours`` sized for them).
     """
-    x = jnp.asarray(x, dtype=float)
+    # host arithmetic in numpy: eager jax.numpy would compile every operation
+    x = np.asarray(x, dtype=float)
     if x.ndim != 2 or x.shape[1] != config.box.ndim:
         raise ValueError(f"x: expected shape (N, {config.box.ndim}), got {x.shape}")
     n, ndim = x.shape
-    m = jnp.broadcast_to(jnp.asarray(m, dtype=float), (n,))
-    v = jnp.zeros((n, 3)) if v is None else jnp.broadcast_to(jnp.asarray(v, float), (n, 3))
-    B = jnp.zeros((n, 3)) if B is None else jnp.broadcast_to(jnp.asarray(B, float), (n, 3))
+    m = np.broadcast_to(np.asarray(m, dtype=float), (n,))
+    v = np.zeros((n, 3)) if v is None else np.broadcast_to(np.asarray(v, float), (n, 3))
+    B = np.zeros((n, 3)) if B is None else np.broadcast_to(np.asarray(B, float), (n, 3))
     if h is None:
-        mean_rho = float(jnp.sum(m)) / float(config.box.volume)
-        h = config.hfact * (m / mean_rho) ** (1.0 / ndim)
-    h, rho, _, capacity = solve_density(x, m, jnp.asarray(h, float), config)
+        mean_rho = float(np.sum(m)) / float(config.box.volume)
+        h = float(config.hfact) * (m / mean_rho) ** (1.0 / ndim)
+    h, rho, _, capacity = solve_density(x, m, np.asarray(h, float), config)
+    h, rho = np.asarray(h), np.asarray(rho)
     if (u is None) == (P is None):
         raise ValueError("make_particles: give exactly one of u and P")
     if u is None:
-        u = config.eos.internal_energy(rho, jnp.broadcast_to(jnp.asarray(P, float), (n,)))
-    u = jnp.broadcast_to(jnp.asarray(u, dtype=float), (n,))
+        u = config.eos.internal_energy(rho, np.broadcast_to(np.asarray(P, float), (n,)))
+    u = np.broadcast_to(np.asarray(u, dtype=float), (n,))
     Brho = B / rho[:, None]
     if config.energy_variable == "total":
-        energy = u + 0.5 * jnp.sum(v**2, axis=-1) + 0.5 * jnp.sum(B**2, axis=-1) / rho
+        energy = u + 0.5 * np.sum(v**2, axis=-1) + 0.5 * np.sum(B**2, axis=-1) / rho
     else:
         energy = u
-    fixed = jnp.zeros((n,), bool) if fixed is None else jnp.asarray(fixed, bool)
+    fixed = np.zeros((n,), bool) if fixed is None else np.asarray(fixed, bool)
+    arrays = dict(x=x, v=v, m=m, Brho=Brho, energy=energy, h=h, rho=rho,
+                  pressure=config.eos.pressure(rho, u), fixed=fixed)
     particles = Particles(
-        x=x, v=v, m=m, Brho=Brho, energy=energy, h=h, rho=rho,
+        **{k: jnp.asarray(a) for k, a in arrays.items()},
         alpha=config.viscosity.initial(n), alpha_B=config.resistivity.initial(n),
-        alpha_u=config.conductivity.initial(n), pressure=config.eos.pressure(rho, u),
-        fixed=fixed, energy_variable=config.energy_variable,
+        alpha_u=config.conductivity.initial(n), energy_variable=config.energy_variable,
     )
     return particles, config.replace(neighbours=capacity)

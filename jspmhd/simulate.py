@@ -30,9 +30,10 @@ Differentiate with respect to a state with ``eqx.filter_grad`` (`Particles` hold
 ``jax.grad(lambda eps: loss(simulate(p, config.replace(tensile_eps=eps), T, n_steps=k)))``.
 
 Neighbour lists have static capacities (``config.neighbours``). A step whose list overflowed
-is invalid; `simulate` reports it in ``overflow`` (OR over every evaluation). `run` checks
-after every chunk, re-allocates bigger buffers (one recompile) and reruns the chunk from its
-start, so a run never continues on a truncated list.
+is invalid; `simulate` reports it in ``overflow`` (OR over every evaluation). In `run` a chunk
+stops before the first step whose list overflowed (that step is not taken); the driver then
+re-allocates bigger buffers (one recompile) and goes on from the last valid state, so a run
+never continues on a truncated list and never redoes a valid step.
 
 `run` uses the adaptive inner scan as its (non-differentiated) fast path too, compiled once
 per configuration as chunks of ``steps_per_chunk`` steps toward the next output time: the
@@ -160,8 +161,14 @@ def _take_step(integrator, config, carry: _Carry, dt, t) -> _Carry:
     return _make_carry(particles, rates, deriv, config, t, carry.step + 1, dt, previous=carry)
 
 
-def _advance_adaptive(integrator, config, carry: _Carry, t1, length: int):
+def _advance_adaptive(integrator, config, carry: _Carry, t1, length: int,
+                      stop_on_overflow: bool = False):
     """Up to ``length`` adaptive steps toward ``t1``; slots after reaching it are skipped.
+
+    With ``stop_on_overflow`` a step whose neighbour list overflowed is not taken: the carry
+    stays at the last valid state, with ``overflow`` set and the list statistics of the
+    failed evaluation (for re-allocation), and the remaining slots are skipped, so that the
+    host can grow the buffers and go on from there without redoing any valid step.
 
     Returns: (carry, (rows stacked (length, ...), valid (length,) bool)).
     """
@@ -180,7 +187,14 @@ def _advance_adaptive(integrator, config, carry: _Carry, t1, length: int):
 
     def body(c, _):
         active = c.t < t1
+        if stop_on_overflow:
+            active = active & ~c.overflow
         new = jax.lax.cond(active, do, skip, c, config)
+        if stop_on_overflow:
+            failed = active & new.overflow
+            kept = dataclasses.replace(c, overflow=new.overflow, nb_stats=new.nb_stats)
+            new = jax.tree.map(lambda a, b: jnp.where(failed, a, b), kept, new)
+            active = active & ~failed
         return new, (new.row, active)
 
     return jax.lax.scan(body, carry, None, length=length)
@@ -435,7 +449,8 @@ class _Compiled:
 
 
 def _chunk_fn(integrator, config, carry, t1, length):
-    return _advance_adaptive(integrator, config, _reset(carry), t1, length)
+    return _advance_adaptive(integrator, config, _reset(carry), t1, length,
+                             stop_on_overflow=True)
 
 
 def _restart_carry(integrator, particles, config, rates, t, step, div_B) -> _Carry:
@@ -448,6 +463,11 @@ def _restart_carry(integrator, particles, config, rates, t, step, div_B) -> _Car
         step=jnp.asarray(step, jnp.int32), div_B=jnp.asarray(div_B, dtype),
         overflow=jnp.zeros((), bool), nb_stats=zeros[1], row=zeros[0],
     )
+
+
+# a new cell grid after h outgrew the cells is sized for this factor times the search radius
+# seen, so that h may grow that much again before the next regrid (and recompile)
+_REGRID_MARGIN = 1.5
 
 
 def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier: float,
@@ -476,12 +496,17 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
         # h outgrew the cells: a coarser grid, sized afresh
         new = _nb.allocate(x, h, box, support=cap.support, skin=cap.skin,
                            capacity_multiplier=multiplier,
-                           min_cell_width=seen_radius * 1.05).capacity
+                           min_cell_width=seen_radius * _REGRID_MARGIN).capacity
     else:
         new = _nb.reallocate(_nb.build(cap, x, h, box), x, h, box,
                              capacity_multiplier=multiplier).capacity
-    changes = {"max_neighbours": max(new.max_neighbours,
-                                     math.ceil(multiplier * stats.get("max_count", 0)))}
+    need = math.ceil(multiplier * stats.get("max_count", 0))
+    if new.tail_rows > 0:  # rows stay sized for the typical count; the tail takes the rest
+        changes = {"tail_rows": max(new.tail_rows, _nb._round_up(
+                       math.ceil(multiplier * stats.get("max_tail_rows", 0)), 8)),
+                   "tail_neighbours": max(new.tail_neighbours, need - new.max_neighbours)}
+    else:
+        changes = {"max_neighbours": max(new.max_neighbours, need)}
     if new.cells_per_axis == cap.cells_per_axis:  # occupancies were seen on this grid
         changes["cell_capacity"] = max(new.cell_capacity,
                                        math.ceil(multiplier * stats.get("max_occupancy", 0)))
@@ -492,6 +517,9 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
     if new == cap:  # nothing visible to grow: grow everything
         grow = {"max_neighbours": math.ceil(multiplier * cap.max_neighbours),
                 "cell_capacity": math.ceil(multiplier * cap.cell_capacity)}
+        if cap.tail_rows > 0:
+            grow["tail_rows"] = math.ceil(multiplier * cap.tail_rows)
+            grow["tail_neighbours"] = math.ceil(multiplier * cap.tail_neighbours)
         if getattr(cap, "stencil_capacity", None) is not None:
             grow["stencil_capacity"] = math.ceil(multiplier * cap.stencil_capacity)
         new = dataclasses.replace(cap, **grow)
@@ -510,7 +538,8 @@ def _with_capacity(config: Config, capacity) -> Config:
 
 
 def _describe(cap) -> str:
-    return (f"max_neighbours {cap.max_neighbours}, cell_capacity {cap.cell_capacity}, "
+    tail = (f" + {cap.tail_rows} tail rows of {cap.tail_neighbours}" if cap.tail_rows else "")
+    return (f"max_neighbours {cap.max_neighbours}{tail}, cell_capacity {cap.cell_capacity}, "
             f"cells {'x'.join(map(str, cap.cells_per_axis))}")
 
 
@@ -551,11 +580,12 @@ def run(
 
     The run advances output interval by output interval; each interval is advanced in chunks
     of at most ``steps_per_chunk`` adaptive steps (one compiled ``lax.scan``). After every
-    chunk the neighbour-overflow flag is checked: on overflow the buffers are re-allocated
-    (bigger ``config.neighbours``, one recompile), the chunk is rerun from its start and the
-    event is logged. After every interval the snapshot and the new diagnostics rows are
-    written to ``out`` (HDF5, flushed). Ctrl-C (KeyboardInterrupt) closes the file, so that it
-    holds every snapshot written so far, and re-raises.
+    chunk the neighbour-overflow flag is checked: a chunk stops before the step whose list
+    overflowed, the buffers are re-allocated (bigger ``config.neighbours``, one recompile),
+    the run goes on from that state and the event is logged. After every interval the
+    snapshot and the new diagnostics rows are written to ``out`` (HDF5, flushed). Ctrl-C
+    (KeyboardInterrupt) closes the file, so that it holds every snapshot written so far, and
+    re-raises.
 
     Args:
         particles: initial `Particles`.
@@ -651,36 +681,39 @@ def run(
         for t1 in times:
             t1_arr = jnp.asarray(t1, dtype)
             new_rows = []
+            failures = 0
             while float(carry.t) < float(t1_arr):
                 start = carry
-                for attempt in range(10):
-                    new, (rows, valid) = compiled("chunk", _chunk_fn, integrator, config,
-                                                  start, t1_arr, steps_per_chunk)
-                    if not bool(new.overflow):
-                        break
+                new, (rows, valid) = compiled("chunk", _chunk_fn, integrator, config, start,
+                                              t1_arr, steps_per_chunk)
+                progressed = int(new.step) > int(start.step)
+                if progressed:
+                    t_now = float(new.t)
+                    if not (np.isfinite(t_now)
+                            and np.isfinite(float(new.row["total_energy"]))):
+                        raise FloatingPointError(
+                            f"simulation: non-finite state in steps {int(start.step) + 1}-"
+                            f"{int(new.step)} (after t = {float(start.t):.6g}); try a smaller "
+                            "courant number"
+                        )
+                    carry = new
+                    new_rows.append(_to_numpy_rows(rows, valid))
+                    bar.update(t_now, int(carry.step))
+                if bool(new.overflow):
+                    # the chunk stopped before the step whose list overflowed: grow the
+                    # buffers (one recompile) and go on from the last valid state
+                    failures = 0 if progressed else failures + 1
+                    if failures >= 10:
+                        raise RuntimeError(
+                            "neighbours: the list still overflows after 10 re-allocations "
+                            "(is a periodic box shorter than twice the kernel support?)")
                     config, cap = _grown_config(config, new, start.particles,
-                                                capacity_multiplier * 1.5**attempt,
+                                                capacity_multiplier * 1.5**failures,
                                                 float(start.t))
-                    say(f"neighbours: list overflowed in steps {int(start.step) + 1}-"
-                        f"{int(new.step)} (t = {float(start.t):.6g} to {float(new.t):.6g}); "
-                        f"re-allocated ({_describe(cap)}) and re-running the chunk")
-                else:
-                    raise RuntimeError(
-                        "neighbours: the list still overflows after 10 re-allocations (is a "
-                        "periodic box shorter than twice the kernel support?)"
-                    )
-                t_now = float(new.t)
-                if not (np.isfinite(t_now) and np.isfinite(float(new.row["total_energy"]))):
-                    raise FloatingPointError(
-                        f"simulation: non-finite state in steps {int(start.step) + 1}-"
-                        f"{int(new.step)} (after t = {float(start.t):.6g}); try a smaller "
-                        "courant number"
-                    )
-                if int(new.step) == int(start.step):
-                    raise RuntimeError(f"simulation: no progress at t = {t_now:.6g}")
-                carry = new
-                new_rows.append(_to_numpy_rows(rows, valid))
-                bar.update(t_now, int(carry.step))
+                    say(f"neighbours: list overflowed in step {int(new.step) + 1} (t = "
+                        f"{float(new.t):.6g}); re-allocated ({_describe(cap)}) and going on")
+                elif not progressed:
+                    raise RuntimeError(f"simulation: no progress at t = {float(new.t):.6g}")
             index += 1
             chunk_rows = _concat(new_rows)
             series.append(chunk_rows)

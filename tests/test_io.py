@@ -127,11 +127,12 @@ def test_overflow_reallocates_and_matches(state, reference):
     count = int(nb.build(cfg.neighbours, p.x, p.h, cfg.box).max_count)
     tight_cells = nb.allocate(p.x, p.h, cfg.box, support=cfg.kernel.support,
                               cell_margin=1.0).capacity
-    tiny = dataclasses.replace(tight_cells, max_neighbours=count)
+    tiny = dataclasses.replace(tight_cells, max_neighbours=count, tail_rows=0)
     messages = []
     out, diag2 = run(p, cfg.replace(neighbours=tiny), T_END, output_every=EVERY,
                      log=messages.append, progress=False, steps_per_chunk=4)
-    assert any("re-running the chunk" in m for m in messages), messages
+    # the run stops before the step whose list overflowed, grows the buffers and goes on
+    assert any("list overflowed in step" in m and "going on" in m for m in messages), messages
     assert not any("initial evaluation" in m for m in messages), messages
     for name in ("x", "v", "Brho", "energy", "rho", "h", "alpha"):
         np.testing.assert_allclose(np.asarray(getattr(out, name)),

@@ -122,14 +122,13 @@ def _fresh(p, cfg):
 
 def test_comparison_fails_without_omega(monkeypatch, state):
     p, cfg = state
-    original = jeq.density_on_list
+    original = jeq.density_on_rows  # the density solve of the hand-coded equations
 
     def no_grad_h(*args, **kwargs):
-        pairs, m_b, r = original(*args, **kwargs)
-        return pairs, m_b, DensityResult(h=r.h, rho=r.rho, omega=jnp.ones_like(r.omega),
-                                         info=r.info)
+        r = original(*args, **kwargs)
+        return DensityResult(h=r.h, rho=r.rho, omega=jnp.ones_like(r.omega), info=r.info)
 
-    monkeypatch.setattr(jeq, "density_on_list", no_grad_h)
+    monkeypatch.setattr(jeq, "density_on_rows", no_grad_h)
     wrong = _fresh(p, cfg.ideal())
     auto = lagrangian.rates(p, cfg.ideal())
     err = float(jnp.max(jnp.abs(wrong.dvdt - auto["dvdt"])) / jnp.max(jnp.abs(auto["dvdt"])))
