@@ -108,6 +108,8 @@ def main(argv=None):
     ap.add_argument("--dtype", default="float64", choices=("float32", "float64"))
     ap.add_argument("--no-autodiff", action="store_true")
     ap.add_argument("--scaling", default=None, help="comma-separated resolutions")
+    ap.add_argument("--block-size", type=int, default=None,
+                    help="rows per block of the pair passes (Config.block_size)")
     args = ap.parse_args(argv)
 
     print(f"device                 {jax.devices()[0].device_kind} ({jax.default_backend()})")
@@ -129,6 +131,8 @@ def main(argv=None):
         return
 
     particles, config, label = _state(args)
+    if args.block_size is not None:
+        config = config.replace(block_size=args.block_size)
     b = breakdown(particles, config, args.repeats)
     cap = b["capacity"]
     print(f"state                  {label}, {b['n']} particles, {args.dtype}")

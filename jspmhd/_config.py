@@ -84,7 +84,9 @@ class Config(eqx.Module):
         viscosity_beta: beta in the signal velocity v_sig = (c_a + c_b - beta v_ab.r)/2 (2).
         courant: C_cour of the time step (0.3); force_factor: C_force (0.25).
         energy_variable: ``"total"`` (e = v^2/2 + u + B^2/2rho, eq. 16) or ``"thermal"`` (u).
-        density_tolerance: relative tolerance of the Newton-Raphson h solve (1e-8). Static.
+        density_tolerance: relative tolerance of the Newton-Raphson h solve (1e-8), no
+            tighter than the precision allows (`jspmhd.density.tolerance_for`: float32 runs
+            use 7.6e-6). Static.
         max_density_iterations: iteration limit of that solve (50). Static.
         neighbours: `jspmhd.neighbours.NeighbourCapacity` (static) sizing the neighbour
             buffers, set by the problem setup from `jspmhd.neighbours.allocate`.

@@ -148,30 +148,33 @@ def block_count(n: int, k: int, block_size: int | None = None) -> int:
 _DEFAULT_BLOCK_SLOTS = 2**13
 
 
-def map_blocks(fn, x: Array, idx: Array, box: Box, own, n_blocks: int):
-    """Evaluate a pair sum block by block over the rows of the neighbour list.
+def map_blocks(fn, x_rows: Array, x: Array, idx: Array, box: Box, own, n_blocks: int):
+    """Evaluate a pair sum block by block over rows of neighbour indices.
 
     ``fn(pairs, own_block) -> pytree of (B, ...) arrays`` computes the sums of B rows from
-    their `Pairs` (B, K) and the block's slice of ``own`` (a pytree of (N, ...) per-particle
-    arrays; neighbour values are gathered inside ``fn`` from arrays it closes over, with
-    ``pairs.idx``). With ``n_blocks > 1`` the rows are padded to ``n_blocks * B`` (padding rows
-    have no neighbours) and processed in a ``lax.map``, so that the (B, K) temporaries of one
-    block stay in cache; the result is the same as one block of N rows.
+    their `Pairs` (B, K) and the block's slice of ``own`` (a pytree of (R, ...) arrays, one
+    entry per row: the row's own particle's values; neighbour values are gathered inside
+    ``fn`` from arrays it closes over, with ``pairs.idx``). x_rows (R, ndim) are the rows'
+    own positions, x (N, ndim) all positions, idx (R, K) the rows' neighbours padded with N.
+    With ``n_blocks > 1`` the rows are padded to ``n_blocks * B`` (padding rows have no
+    neighbours) and processed in a ``lax.map``, so that the (B, K) temporaries of one block
+    stay in cache; the result is the same as one block of R rows.
 
-    Returns: the pytree of ``fn``'s outputs with leading axis N.
+    Returns: the pytree of ``fn``'s outputs with leading axis R.
     """
-    n, k = idx.shape
+    n = x.shape[0]
+    rows, k = idx.shape
     if n_blocks <= 1:
-        return fn(block_pairs(x, x, idx, box), own)
-    size = -(-n // n_blocks)
-    pad = n_blocks * size - n
+        return fn(block_pairs(x_rows, x, idx, box), own)
+    size = -(-rows // n_blocks)
+    pad = n_blocks * size - rows
 
     def split(a, fill):
         a = jnp.concatenate([a, jnp.broadcast_to(fill, (pad,) + a.shape[1:]).astype(a.dtype)])
         return a.reshape((n_blocks, size) + a.shape[1:])
 
-    # padding rows: a copy of particle 0 with no neighbours (finite values, no pairs)
-    blocks = (split(x, x[0]), split(idx, jnp.full((k,), n, idx.dtype)),
+    # padding rows: a copy of the first row's particle with no neighbours (no pairs)
+    blocks = (split(x_rows, x_rows[0]), split(idx, jnp.full((k,), n, idx.dtype)),
               jax.tree.map(lambda a: split(a, a[0]), own))
 
     def body(block):
@@ -179,30 +182,44 @@ def map_blocks(fn, x: Array, idx: Array, box: Box, own, n_blocks: int):
         return fn(block_pairs(xb, x, ib, box), ob)
 
     out = jax.lax.map(body, blocks)
-    return jax.tree.map(lambda a: a.reshape((n_blocks * size,) + a.shape[2:])[:n], out)
+    return jax.tree.map(lambda a: a.reshape((n_blocks * size,) + a.shape[2:])[:rows], out)
 
 
 def map_rows(fn, x: Array, nlist, box: Box, own, n_blocks: int, combine=None):
     """`map_blocks` over the rows of a `jspmhd.neighbours.NeighbourList`, tail rows included.
 
-    The main rows (N, K) go block by block; the tail rows (the further neighbours of the few
-    particles with more than K) in one more block, whose results are added to their
-    particles' rows with ``combine(main, tail)`` (default: addition; a tail's zero row is
-    the identity for particles without one, so ``combine`` may also be a maximum of
-    non-negative values).
+    The tail rows (the further neighbours of the few particles with more than K) are cut
+    into rows of K and appended to the main rows, so that one compiled loop body serves all
+    rows; their results are folded into their particles' rows with ``combine(a, b)``
+    (default: addition; a zero row is the identity for particles without a tail, so
+    ``combine`` may also take the maximum of non-negative values).
+
+    Args: fn as in `map_blocks`; x (N, ndim); nlist; box; own: pytree of (N, ...) arrays;
+        n_blocks: the number of blocks for the N main rows (more for the tail).
 
     Returns: the pytree of ``fn``'s outputs with leading axis N.
     """
-    out = map_blocks(fn, x, nlist.idx, box, own, n_blocks)
-    ids = nlist.tail_ids
-    if ids.shape[0] == 0:
-        return out
-    n = x.shape[0]
-    safe = jnp.minimum(ids, n - 1)
-    tail = fn(block_pairs(x[safe], x, nlist.tail_idx, box),
-              jax.tree.map(lambda a: a[safe], own))
-    slot = nlist.tail_slot()
-    tail = jax.tree.map(
-        lambda t: jnp.concatenate([t, jnp.zeros((1,) + t.shape[1:], t.dtype)])[slot], tail)
     combine = combine or (lambda a, b: jax.tree.map(jnp.add, a, b))
-    return combine(out, tail)
+    ids = nlist.tail_ids
+    n, k = nlist.idx.shape
+    if ids.shape[0] == 0:
+        return map_blocks(fn, x, x, nlist.idx, box, own, n_blocks)
+    m, k_tail = nlist.tail_idx.shape
+    parts = -(-k_tail // k)  # a tail row becomes `parts` rows of K
+    tail = jnp.concatenate([nlist.tail_idx, jnp.full((m, parts * k - k_tail), n, jnp.int32)],
+                           axis=1).reshape(m * parts, k)
+    owners = jnp.repeat(jnp.minimum(ids, n - 1), parts)
+    rows = n + m * parts
+    out = map_blocks(fn, jnp.concatenate([x, x[owners]]), x,
+                     jnp.concatenate([nlist.idx, tail]), box,
+                     jax.tree.map(lambda a: jnp.concatenate([a, a[owners]]), own),
+                     max(1, -(-n_blocks * rows // n)) if n_blocks > 1 else 1)
+    main = jax.tree.map(lambda a: a[:n], out)
+    pieces = jax.tree.map(lambda a: a[n:].reshape((m, parts) + a.shape[1:]), out)
+    folded = jax.tree.map(lambda a: a[:, 0], pieces)
+    for j in range(1, parts):
+        folded = combine(folded, jax.tree.map(lambda a, j=j: a[:, j], pieces))
+    slot = nlist.tail_slot()
+    folded = jax.tree.map(
+        lambda t: jnp.concatenate([t, jnp.zeros((1,) + t.shape[1:], t.dtype)])[slot], folded)
+    return combine(main, folded)

@@ -94,7 +94,7 @@ def _build_parser() -> _Parser:
                    help="config parameter (e.g. courant=0.2, viscosity.alpha_min=0.05) or "
                         "problem parameter; repeatable")
     r.add_argument("--dtype", default="float64",
-                   help="float64 (default) or float32 (then density_tolerance=1e-5 unless set)")
+                   help="float64 (default) or float32 (the h-solve tolerance follows the dtype)")
     r.add_argument("--no-plot", action="store_true", help="do not write a PNG")
     r.add_argument("--quiet", action="store_true", help="no progress output")
 
@@ -130,11 +130,6 @@ def _cmd_list(args) -> int:
 
 def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
-
-
-#: the h-solve tolerance of float32 runs (1e-8, the float64 default, is below float32
-#: round-off)
-FLOAT32_DENSITY_TOLERANCE = 1e-5
 
 
 @contextlib.contextmanager
@@ -227,8 +222,6 @@ def _run_command(args) -> int:
                 Config(box=Box([0.0], [1.0])).replace(**simple)
             except (ValueError, TypeError) as exc:
                 raise UsageError(f"--set: {exc}") from None
-        if args.dtype == "float32" and "density_tolerance" not in changes:
-            changes["density_tolerance"] = FLOAT32_DENSITY_TOLERANCE
         t_end = t_end if t_end is not None else spec.t_end
         every = output_every if output_every is not None else t_end / 10.0
         out = args.out or f"{spec.name}.h5"

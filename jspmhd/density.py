@@ -28,7 +28,15 @@ __all__ = [
     "density_on_list",
     "density_on_rows",
     "PairRows",
+    "tolerance_for",
 ]
+
+
+def tolerance_for(tolerance: float, dtype) -> float:
+    """The relative tolerance of the h solve at a floating-point precision: the configured
+    one, but no tighter than 64 ulp of ``dtype`` (float32: 7.6e-6; at float64 the default
+    1e-8 is kept), so that a float32 state converges instead of exhausting the iterations."""
+    return max(float(tolerance), 64.0 * float(jnp.finfo(dtype).eps))
 
 
 class PairRows(eqx.Module):
@@ -199,7 +207,7 @@ def density_on_list(x: Array, m: Array, idx: Array, h0: Array, config, *, skin=N
     pairs = pair_geometry(x, idx, config.box)
     m_b = jnp.where(pairs.mask, gather(m, idx), 0.0)
     result = density(config.kernel, config.box.ndim, pairs.r, m, m_b, config.hfact, h0,
-                     h0 * (1.0 + skin), tolerance=config.density_tolerance,
+                     h0 * (1.0 + skin), tolerance=tolerance_for(config.density_tolerance, x.dtype),
                      max_iterations=config.max_density_iterations)
     return pairs, m_b, result
 
@@ -222,5 +230,5 @@ def density_on_rows(x: Array, m: Array, nlist, h0: Array, config, *, skin=None):
     rows = PairRows(r=main.r, m_b=jnp.where(main.mask, gather(m, nlist.idx), 0.0), tail_r=r_t,
                     tail_m_b=mb_t, tail_ids=nlist.tail_ids, tail_slot=nlist.tail_slot())
     return density(config.kernel, config.box.ndim, rows, m, None, config.hfact, h0,
-                   h0 * (1.0 + skin), tolerance=config.density_tolerance,
+                   h0 * (1.0 + skin), tolerance=tolerance_for(config.density_tolerance, x.dtype),
                    max_iterations=config.max_density_iterations)

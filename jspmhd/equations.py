@@ -20,7 +20,7 @@ from . import neighbours as _nb
 from ._config import Config
 from ._pairs import Pairs, as_columns, dot, gather, gather_vector, safe_sqrt
 from ._state import Particles
-from .density import DensityResult, density_on_list, density_on_rows
+from .density import DensityResult, density_on_list, density_on_rows, tolerance_for
 from .dissipation import dissipation_rates, fast_speed_along
 from .energy import thermal_energy_rate, total_energy_rate
 from .gradients import Gradients, gradient_estimates
@@ -134,7 +134,7 @@ def _solved_state(particles: Particles, config: Config) -> dict:
     if config.checks == "raise":
         h = eqx.error_if(
             h,
-            (dens.info[1] > config.density_tolerance) & ~nlist.overflow,
+            (dens.info[1] > tolerance_for(config.density_tolerance, h.dtype)) & ~nlist.overflow,
             "density: the smoothing-length iteration did not converge (h = hfact "
             "(m/rho)^(1/ndim) has no solution within the iteration limit; check masses and "
             "positions)",

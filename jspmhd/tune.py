@@ -79,6 +79,7 @@ from . import neighbours as _nb
 from ._config import Config
 from ._pairs import gather, pair_geometry
 from ._state import Box, Particles
+from .density import tolerance_for
 from .equations import _derivatives, check_particles
 from .integrate import AbstractIntegrator, Rates, get_integrator
 
@@ -237,7 +238,8 @@ def _zero_rates(particles: Particles) -> Rates:
     z = jnp.zeros_like
     return Rates(dvdt=z(particles.v), dBrhodt=z(particles.Brho), denergydt=z(particles.energy),
                  dalphadt=z(particles.alpha), dalphaBdt=z(particles.alpha_B),
-                 dalphaudt=z(particles.alpha_u), dt=jnp.zeros((), particles.x.dtype))
+                 dalphaudt=z(particles.alpha_u), dt=jnp.zeros((), particles.x.dtype),
+                 dhdt=z(particles.h))
 
 
 def evolve(
@@ -277,7 +279,8 @@ def evolve(
         p, r = carry
         p, r, deriv = integrator.step(p, r, h, config)
         ratio = jnp.where(h > 0, deriv.dt / jnp.where(h > 0, h, 1.0), jnp.inf)
-        converged = deriv.density_info[1] <= config.density_tolerance
+        converged = deriv.density_info[1] <= tolerance_for(config.density_tolerance,
+                                                           deriv.h.dtype)
         positive = jnp.all(jnp.where(p.fixed, 0.0, deriv.u) >= 0)
         return (p, r), (deriv.overflow, ratio, converged, positive)
 

@@ -20,3 +20,13 @@ def test_bench_tune_runs_at_toy_size(capsys):
     out = capsys.readouterr().out
     assert "gradient (s)" in out and "no fix (eps = 0)" in out
     assert "nan" not in out.lower()
+
+
+def test_side_by_side_runs_at_toy_size(capsys):
+    rows = _load("side_by_side").main(["shock-tube", "--jspmhd-only", "--t-end", "0.002"])
+    out = capsys.readouterr().out
+    (row,) = rows
+    assert "skipped" in row["ndspmhd"] and "skipped" in out
+    assert row["cold"]["steps"] > 0 and row["warm"]["steps"] == row["cold"]["steps"]
+    # the rerun loads what the first run compiled
+    assert row["warm"]["compile"] < row["cold"]["compile"]

@@ -95,3 +95,18 @@ def test_nonconvergence_is_an_error():
         "alpha_u")}, "h": p.h * 0.8, "energy_variable": p.energy_variable})
     with pytest.raises(Exception, match="did not converge"):
         jspmhd.derivatives(p, cfg)
+
+
+def test_float32_state_converges_with_a_dtype_tolerance():
+    """A state cast to float32 keeps density_tolerance = 1e-8 in its config, below float32
+    round-off: the solve must stop at the float32 tolerance instead of failing."""
+    p, cfg = jspmhd.problems.orszag_tang(resolution=16)
+    p32, cfg32 = jspmhd.astype((p, cfg), jnp.float32)
+    assert cfg32.density_tolerance == 1e-8
+    d64 = jspmhd.derivatives(p, cfg)
+    d32 = jspmhd.derivatives(p32, cfg32)  # raises if the h iteration did not converge
+    assert d32.h.dtype == jnp.float32
+    assert float(d32.density_info[1]) <= jspmhd.density.tolerance_for(1e-8, jnp.float32)
+    np.testing.assert_allclose(np.asarray(d32.h), np.asarray(d64.h), rtol=3e-5)
+    np.testing.assert_allclose(np.asarray(d32.dvdt), np.asarray(d64.dvdt), rtol=0,
+                               atol=1e-4 * float(jnp.max(jnp.abs(d64.dvdt))))
