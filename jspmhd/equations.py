@@ -121,6 +121,11 @@ def solve_state_density(
                          lambda nl, h0: (nl, *density_on_list(x, m, nl.dense(), h0, config)))
 
 
+_UNCONVERGED = ("density: the smoothing-length iteration did not converge (h = hfact "
+                "(m/rho)^(1/ndim) has no solution within the iteration limit; check masses and "
+                "positions)")
+
+
 def _solved_state(particles: Particles, config: Config) -> dict:
     """Stage 1 of an evaluation: neighbour list, h and rho (with the convergence check), and
     the per-particle quantities the pair passes use (a dict of (N,) / (N, 3) arrays, plus
@@ -135,9 +140,7 @@ def _solved_state(particles: Particles, config: Config) -> dict:
         h = eqx.error_if(
             h,
             (dens.info[1] > tolerance_for(config.density_tolerance, h.dtype)) & ~nlist.overflow,
-            "density: the smoothing-length iteration did not converge (h = hfact "
-            "(m/rho)^(1/ndim) has no solution within the iteration limit; check masses and "
-            "positions)",
+            _UNCONVERGED,
         )
     rho, omega = dens.rho, dens.omega
     B = particles.Brho * rho[:, None]

@@ -61,7 +61,8 @@ from . import neighbours as _nb
 from ._config import Config
 from ._diagnostics import diagnostics_from
 from ._state import Particles, astype
-from .equations import check_particles, ensure_neighbours
+from .density import tolerance_for
+from .equations import _UNCONVERGED, check_particles, ensure_neighbours
 from .integrate import AbstractIntegrator, Rates, get_integrator
 
 __all__ = ["SimulationResult", "simulate", "run", "resume", "output_grid"]
@@ -70,8 +71,9 @@ __all__ = ["SimulationResult", "simulate", "run", "resume", "output_grid"]
 class _Carry(eqx.Module):
     """Loop state: particles, carried rates, time, step counter, per-particle div B of the last
     evaluation, neighbour-overflow flag and list statistics (the maxima of the ``max_*``
-    fields of `jspmhd.neighbours.NeighbourList`, since the last reset), and the diagnostics
-    row of the current state."""
+    fields of `jspmhd.neighbours.NeighbourList`, since the last reset), the flag of an h solve
+    that did not converge (on a valid list) since the last reset, and the diagnostics row of
+    the current state."""
 
     particles: Particles
     rates: Rates
@@ -81,6 +83,7 @@ class _Carry(eqx.Module):
     overflow: Array
     nb_stats: dict
     row: dict
+    unconverged: Array
 
 
 class SimulationResult(eqx.Module):
@@ -146,13 +149,17 @@ def _make_carry(particles, rates, deriv, config, t, step, dt, previous=None) -> 
     dtype = particles.x.dtype
     overflow = jnp.asarray(deriv.overflow, bool)
     stats = _nb_stats(deriv.neighbours)
+    unconverged = (deriv.density_info[1] > tolerance_for(config.density_tolerance, dtype)) & (
+        ~overflow)
     if previous is not None:
         overflow = overflow | previous.overflow
         stats = {k: jnp.maximum(v, previous.nb_stats[k]) for k, v in stats.items()}
+        unconverged = unconverged | previous.unconverged
     return _Carry(
         particles=particles, rates=rates, t=jnp.asarray(t, dtype),
         step=jnp.asarray(step, jnp.int32), div_B=deriv.gradients.div_B, overflow=overflow,
         nb_stats=stats, row=_row(particles, config, deriv, t, step, dt),
+        unconverged=unconverged,
     )
 
 
@@ -226,6 +233,7 @@ def _reset(carry: _Carry) -> _Carry:
     return dataclasses.replace(
         carry, overflow=jnp.zeros((), bool),
         nb_stats=jax.tree.map(jnp.zeros_like, carry.nb_stats),
+        unconverged=jnp.zeros((), bool),
     )
 
 
@@ -448,6 +456,19 @@ class _Compiled:
         return compiled(*args)
 
 
+def _unchecked(config: Config) -> Config:
+    """The config the run's chunks are compiled with: no runtime checks traced (an
+    ``eqx.error_if`` is a host callback, and JAX cannot store a program with one in the
+    persistent compilation cache); the driver raises the same errors from the carried flags
+    (`_check_converged`)."""
+    return config if config.checks == "off" else dataclasses.replace(config, checks="off")
+
+
+def _check_converged(carry: _Carry, start_t: float) -> None:
+    if bool(carry.unconverged):
+        raise RuntimeError(f"{_UNCONVERGED} (in the steps after t = {start_t:.6g})")
+
+
 def _chunk_fn(integrator, config, carry, t1, length):
     return _advance_adaptive(integrator, config, _reset(carry), t1, length,
                              stop_on_overflow=True)
@@ -462,6 +483,7 @@ def _restart_carry(integrator, particles, config, rates, t, step, div_B) -> _Car
         particles=particles, rates=rates, t=jnp.asarray(t, dtype),
         step=jnp.asarray(step, jnp.int32), div_B=jnp.asarray(div_B, dtype),
         overflow=jnp.zeros((), bool), nb_stats=zeros[1], row=zeros[0],
+        unconverged=jnp.zeros((), bool),
     )
 
 
@@ -658,8 +680,10 @@ def run(
             index = int(restart["index"])
         else:
             for attempt in range(10):
-                carry = compiled("init", _initial_carry, integrator, particles, config,
-                                 jnp.asarray(0.0, dtype), jnp.asarray(0, jnp.int32))
+                carry = compiled("init", _initial_carry, integrator, particles,
+                                 _unchecked(config), jnp.asarray(0.0, dtype),
+                                 jnp.asarray(0, jnp.int32))
+                _check_converged(carry, 0.0)
                 if not bool(carry.overflow):
                     break
                 config, cap = _grown_config(config, carry, particles,
@@ -684,8 +708,10 @@ def run(
             failures = 0
             while float(carry.t) < float(t1_arr):
                 start = carry
-                new, (rows, valid) = compiled("chunk", _chunk_fn, integrator, config, start,
-                                              t1_arr, steps_per_chunk)
+                new, (rows, valid) = compiled("chunk", _chunk_fn, integrator,
+                                              _unchecked(config), start, t1_arr,
+                                              steps_per_chunk)
+                _check_converged(new, float(start.t))
                 progressed = int(new.step) > int(start.step)
                 if progressed:
                     t_now = float(new.t)
