@@ -83,6 +83,16 @@ __all__ = [
 # separate two neighbours by more than one cell.
 _WIDTH_TOL = 1e-9
 _WORD_BITS = 64
+
+
+def _word_bits() -> int:
+    """Bits per packed hit word: 64, or 32 where JAX runs without 64-bit types (x64 off, as
+    in ``jspmhd run --dtype float32``; uint64 would silently become uint32 and lose hits)."""
+    return _WORD_BITS if jax.config.jax_enable_x64 else 32
+
+
+def _word_dtype():
+    return jnp.uint64 if _word_bits() == 64 else jnp.uint32
 # stencil tables up to this many entries are embedded as constants (faster to compile),
 # larger ones computed in the graph
 _MAX_CONSTANT = 2**18
@@ -275,7 +285,8 @@ def _layout(capacity: NeighbourCapacity):
     """Static layout of a particle's candidate list and of its packed hit words.
 
     The ``T`` candidate slots (the contents of the stencil cells, concatenated in stencil
-    order) are spread evenly over ``n_words = ceil(T / 64)`` 64-bit words of ``bits`` bits,
+    order) are spread evenly over ``n_words = ceil(T / 64)`` 64-bit words (32-bit words with
+    x64 off) of ``bits`` bits,
     each made of one or two chunks of ``chunk <= 32`` bits (so that no reduction is longer
     than 32, which XLA:CPU would rewrite into a slow reduce-window); bit ``b`` of word ``w``
     is candidate ``w * bits + b``.
@@ -284,7 +295,7 @@ def _layout(capacity: NeighbourCapacity):
         dict with n_slots (= n_words * bits >= T), chunk, n_words and bits.
     """
     t = capacity.candidates()
-    n_words = math.ceil(t / _WORD_BITS)
+    n_words = math.ceil(t / _word_bits())
     per_word = math.ceil(math.ceil(t / n_words) / 32)  # chunks per word: 1 or 2
     chunk = math.ceil(t / (n_words * per_word))
     return dict(n_slots=n_words * per_word * chunk, chunk=chunk, n_words=n_words,
@@ -306,14 +317,17 @@ def _bin(cells_per_axis, xw, box: Box):
 
 
 def _select_bit(word, rank):
-    """Position of the rank-th (0-based) set bit of the uint64 ``word`` (branch-free binary
-    search with popcounts; the lower 32 bits first, then 32-bit lanes)."""
-    low32 = (word & jnp.uint64(0xFFFFFFFF)).astype(jnp.uint32)
-    c = jax.lax.population_count(low32).astype(jnp.int32)
-    go = rank >= c
-    w = jnp.where(go, (word >> jnp.uint64(32)).astype(jnp.uint32), low32)
-    rank = jnp.where(go, rank - c, rank)
-    pos = jnp.where(go, 32, 0).astype(jnp.int32)
+    """Position of the rank-th (0-based) set bit of the uint64 (or uint32) ``word``
+    (branch-free binary search with popcounts; the lower 32 bits first, then 32-bit lanes)."""
+    if word.dtype == jnp.uint32:
+        w, pos = word, jnp.zeros(jnp.shape(word), jnp.int32)
+    else:
+        low32 = (word & jnp.uint64(0xFFFFFFFF)).astype(jnp.uint32)
+        c = jax.lax.population_count(low32).astype(jnp.int32)
+        go = rank >= c
+        w = jnp.where(go, (word >> jnp.uint64(32)).astype(jnp.uint32), low32)
+        rank = jnp.where(go, rank - c, rank)
+        pos = jnp.where(go, 32, 0).astype(jnp.int32)
     for width in (16, 8, 4, 2, 1):
         c = jax.lax.population_count(w & jnp.uint32((1 << width) - 1)).astype(jnp.int32)
         go = rank >= c
@@ -455,13 +469,14 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
     hit = (r2 < jnp.maximum(rs[:n, None], cand_r[cell_s])) & (tt != t_self[:, None])
     # pack into 64-bit words: chunks of <= 32 bits, then per_word chunks per word
     hit = hit.reshape(n, n_slots // chunk, chunk)
-    shifts = jnp.left_shift(jnp.uint64(1), jnp.arange(chunk, dtype=jnp.uint64))
-    pieces = jnp.sum(jnp.where(hit, shifts, jnp.uint64(0)), axis=-1, dtype=jnp.uint64)
+    wd = _word_dtype()
+    shifts = jnp.left_shift(wd(1), jnp.arange(chunk, dtype=wd))
+    pieces = jnp.sum(jnp.where(hit, shifts, wd(0)), axis=-1, dtype=wd)
     per_word = bits // chunk
     pieces = pieces.reshape(n, n_words, per_word)
     words = pieces[..., 0]
     for q in range(1, per_word):
-        words = words | (pieces[..., q] << jnp.uint64(q * chunk))
+        words = words | (pieces[..., q] << wd(q * chunk))
 
     # 4. per particle (original order): compaction of the hit bits into K slots, and of the
     #    rows with more than K neighbours into the tail rows

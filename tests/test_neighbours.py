@@ -349,3 +349,23 @@ def test_two_cells_on_a_periodic_axis_rejected():
     cap = nb.NeighbourCapacity(8, 8, (2, 3), SUPPORT)
     with pytest.raises(ValueError, match="periodic axis needs 1"):
         nb.build(cap, np.full((4, 2), 0.5), np.full(4, 0.1), box)
+
+
+def test_matches_brute_force_with_x64_off():
+    """Without 64-bit types (``jspmhd run --dtype float32``) the hit words are 32-bit: a list
+    with more than 32 candidates per particle must still be exact (uint64 words would be
+    truncated to uint32 and lose hits silently)."""
+    x, h, box = make_case(2, (True, True), "uniform", 1500, seed=5)
+    previous = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", False)
+    try:
+        x32, h32 = x.astype(np.float32), h.astype(np.float32)
+        box32 = Box(np.zeros(2, np.float32), np.ones(2, np.float32), True)
+        nl = nb.allocate(x32, h32, box32, support=SUPPORT)
+        assert nl.capacity.candidates() > 64  # several words per particle
+        got = row_sets(nl)
+        ref = nb.brute_force(x32, h32, box32, support=SUPPORT)
+        assert not bool(nl.overflow)
+        assert got == row_sets(ref)
+    finally:
+        jax.config.update("jax_enable_x64", previous)
