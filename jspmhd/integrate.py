@@ -40,7 +40,6 @@ __all__ = [
     "evaluate",
     "get_integrator",
     "kick",
-    "predict_smoothing_length",
     "with_cache",
 ]
 
@@ -55,9 +54,6 @@ class Rates(eqx.Module):
         dalphadt, dalphaBdt, dalphaudt: switch rates (N,).
         dt: the largest stable time step from that evaluation (scalar),
             min(C_cour h / v_sig, C_force sqrt(h / |a|)).
-        dhdt: dh/dt = -(h / (nu rho)) drho/dt (N,): not integrated, only the first guess of
-            the next density solve (h + dt dh/dt, so that Newton-Raphson starts near the
-            root); zero (no prediction) where unknown.
     """
 
     dvdt: Array
@@ -67,7 +63,6 @@ class Rates(eqx.Module):
     dalphaBdt: Array
     dalphaudt: Array
     dt: Array
-    dhdt: Array
 
     @classmethod
     def from_derivatives(cls, deriv: Derivatives) -> Rates:
@@ -75,23 +70,8 @@ class Rates(eqx.Module):
         return cls(
             dvdt=deriv.dvdt, dBrhodt=deriv.dBrhodt, denergydt=deriv.denergydt,
             dalphadt=deriv.dalphadt, dalphaBdt=deriv.dalphaBdt, dalphaudt=deriv.dalphaudt,
-            dt=deriv.dt, dhdt=_smoothing_length_rate(deriv),
+            dt=deriv.dt,
         )
-
-
-def _smoothing_length_rate(deriv: Derivatives) -> Array:
-    """dh/dt = -(h / (nu rho)) drho/dt from h = hfact (m / rho)^(1/nu), (N,)."""
-    ndim = deriv.gradients.grad_B.shape[1]
-    return -deriv.h * deriv.drhodt / (ndim * deriv.rho)
-
-
-def predict_smoothing_length(particles: Particles, rates: Rates, dt) -> Particles:
-    """h advanced by ``dt * rates.dhdt`` (kept within a factor 0.8 - 1.25 of h): the first
-    guess of the density solve at the state a time dt later. The solve finds the same h to
-    its tolerance from any nearby guess; a good one saves Newton iterations."""
-    h = particles.h
-    guess = jnp.clip(h + dt * rates.dhdt, 0.8 * h, 1.25 * h)
-    return dataclasses.replace(particles, h=guess)
 
 
 def kick(particles: Particles, rates: Rates, dt) -> Particles:
@@ -193,7 +173,7 @@ class Leapfrog(AbstractIntegrator):
     def step(self, particles, rates, dt, config):
         half = kick(particles, rates, 0.5 * dt)
         half = drift(half, half.v, dt, config)
-        predicted = predict_smoothing_length(kick(half, rates, 0.5 * dt), rates, dt)
+        predicted = kick(half, rates, 0.5 * dt)
         deriv = evaluate(predicted, config)
         new_rates = Rates.from_derivatives(deriv)
         new = kick(half, new_rates, 0.5 * dt)
@@ -219,7 +199,7 @@ class PredictorCorrector(AbstractIntegrator):
 
     def step(self, particles, rates, dt, config):
         mid = drift(kick(particles, rates, 0.5 * dt), particles.v, 0.5 * dt, config)
-        deriv = evaluate(predict_smoothing_length(mid, rates, 0.5 * dt), config)
+        deriv = evaluate(mid, config)
         new_rates = Rates.from_derivatives(deriv)
         new = drift(kick(particles, new_rates, dt), mid.v, dt, config)
         return with_cache(new, deriv, config), new_rates, deriv

@@ -8,8 +8,8 @@ Layout::
     /snapshots/000000      attrs: time, step, neighbours (JSON capacity)
         x (N, ndim), v (N, 3), B (N, 3), m, rho, u, P, h, divB (N,)
         Brho (N, 3), energy, alpha, alpha_B, alpha_u (N,), fixed (N,) bool   (restart)
-        rates/ dvdt (N, 3), dBrhodt (N, 3), denergydt, dalphadt, dalphaBdt, dalphaudt, dhdt
-               (N,), dt ()                                (the carried derivative: restart)
+        rates/ dvdt (N, 3), dBrhodt (N, 3), denergydt, dalphadt, dalphaBdt, dalphaudt (N,),
+               dt ()                                      (the carried derivative: restart)
     /diagnostics           one resizable dataset per time series (time, step, dt, dt_max,
                            energies, momentum (n, 3), ...), appended after every snapshot
 
@@ -189,7 +189,6 @@ class Writer:
             for name in _RATES:
                 r.create_dataset(name, data=np.asarray(getattr(rates, name)))
             r.create_dataset("dt", data=np.asarray(rates.dt))
-            r.create_dataset("dhdt", data=np.asarray(rates.dhdt))
         f.flush()
         return index
 
@@ -356,11 +355,7 @@ def load_restart(path, index: int = -1) -> dict[str, Any]:
     s = read_snapshot(path, i)
     if "rates" not in s:
         raise ValueError(f"{path}: snapshot {i} has no stored rates; cannot restart from it")
-    stored = s["rates"]
-    rates = Rates(**{k: jnp.asarray(stored[k]) for k in (*_RATES, "dt")},
-                  # files written before dh/dt was carried: no prediction for the first step
-                  dhdt=jnp.asarray(stored["dhdt"]) if "dhdt" in stored
-                  else jnp.zeros_like(jnp.asarray(stored["denergydt"])))
+    rates = Rates(**{k: jnp.asarray(s["rates"][k]) for k in (*_RATES, "dt")})
     return dict(
         particles=_particles(s, data.attrs.get("energy_variable", "total")),
         config=data.make_config(i), rates=rates, time=s["time"], step=s["step"],
