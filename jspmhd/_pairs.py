@@ -84,22 +84,9 @@ def pad3(vec: Array) -> Array:
 def pair_geometry(x: Array, idx: Array, box: Box) -> Pairs:
     """Args: x positions (N, ndim); idx (N, K) neighbour indices padded with N; box.
 
-    Returns: `Pairs`.
+    Returns: `Pairs` (every particle's row: `block_pairs` with the block = all particles).
     """
-    n, ndim = x.shape
-    mask = idx < n
-    comps = []
-    for axis in range(ndim):
-        d = x[:, axis][:, None] - gather(x[:, axis], idx)
-        if box.periodic[axis]:
-            L = box.size[axis]
-            d = d - L * jnp.round(d / L)
-        comps.append(jnp.where(mask, d, 0.0))
-    dx = jnp.stack(comps)
-    r = safe_sqrt(dot(dx, dx))
-    inv_r = jnp.where(r > 0, 1.0 / jnp.where(r > 0, r, 1.0), 0.0)
-    rhat = dx * inv_r[None]
-    return Pairs(idx=idx, mask=mask, dx=dx, r=r, rhat=rhat)
+    return block_pairs(x, x, idx, box)
 
 
 def materialise(tree, always_true):

@@ -29,6 +29,7 @@ __all__ = [
     "density_on_rows",
     "PairRows",
     "tolerance_for",
+    "unconverged",
 ]
 
 
@@ -206,10 +207,22 @@ def density_on_list(x: Array, m: Array, idx: Array, h0: Array, config, *, skin=N
     skin = config.neighbours.skin if skin is None else skin
     pairs = pair_geometry(x, idx, config.box)
     m_b = jnp.where(pairs.mask, gather(m, idx), 0.0)
-    result = density(config.kernel, config.box.ndim, pairs.r, m, m_b, config.hfact, h0,
-                     h0 * (1.0 + skin), tolerance=tolerance_for(config.density_tolerance, x.dtype),
-                     max_iterations=config.max_density_iterations)
-    return pairs, m_b, result
+    return pairs, m_b, _density_with(config, PairRows.dense(pairs.r, m_b), m, h0, skin)
+
+
+def _density_with(config, rows: PairRows, m: Array, h0: Array, skin) -> DensityResult:
+    """`density` with the config's kernel, hfact and iteration settings (the tolerance at the
+    precision of the rows), looking for h below ``h0 (1 + skin)``."""
+    return density(config.kernel, config.box.ndim, rows, m, None, config.hfact, h0,
+                   h0 * (1.0 + skin), tolerance=tolerance_for(config.density_tolerance,
+                                                              rows.r.dtype),
+                   max_iterations=config.max_density_iterations)
+
+
+def unconverged(config, info: Array, overflow) -> Array:
+    """True where an h solve (its ``info``) stopped above its tolerance on a list that did not
+    overflow (an overflowed list is re-sized and the solve redone, not an error)."""
+    return (info[1] > tolerance_for(config.density_tolerance, info.dtype)) & ~overflow
 
 
 def density_on_rows(x: Array, m: Array, nlist, h0: Array, config, *, skin=None):
@@ -229,6 +242,4 @@ def density_on_rows(x: Array, m: Array, nlist, h0: Array, config, *, skin=None):
         r_t, mb_t = tail.r, jnp.where(tail.mask, gather(m, nlist.tail_idx), 0.0)
     rows = PairRows(r=main.r, m_b=jnp.where(main.mask, gather(m, nlist.idx), 0.0), tail_r=r_t,
                     tail_m_b=mb_t, tail_ids=nlist.tail_ids, tail_slot=nlist.tail_slot())
-    return density(config.kernel, config.box.ndim, rows, m, None, config.hfact, h0,
-                   h0 * (1.0 + skin), tolerance=tolerance_for(config.density_tolerance, x.dtype),
-                   max_iterations=config.max_density_iterations)
+    return _density_with(config, rows, m, h0, skin)

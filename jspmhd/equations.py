@@ -20,7 +20,7 @@ from . import neighbours as _nb
 from ._config import Config
 from ._pairs import Pairs, as_columns, dot, gather, gather_vector, safe_sqrt
 from ._state import Particles
-from .density import DensityResult, density_on_list, density_on_rows, tolerance_for
+from .density import DensityResult, density_on_list, density_on_rows, unconverged
 from .dissipation import dissipation_rates, fast_speed_along
 from .energy import thermal_energy_rate, total_energy_rate
 from .gradients import Gradients, gradient_estimates
@@ -139,7 +139,7 @@ def _solved_state(particles: Particles, config: Config) -> dict:
     if config.checks == "raise":
         h = eqx.error_if(
             h,
-            (dens.info[1] > tolerance_for(config.density_tolerance, h.dtype)) & ~nlist.overflow,
+            unconverged(config, dens.info, nlist.overflow),
             _UNCONVERGED,
         )
     rho, omega = dens.rho, dens.omega

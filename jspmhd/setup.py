@@ -9,7 +9,7 @@ import numpy as np
 from . import neighbours as _nb
 from ._config import Config
 from ._state import Box, Particles
-from .density import density_on_list, tolerance_for
+from .density import density_on_list, unconverged
 
 __all__ = ["lattice", "make_particles", "solve_density"]
 
@@ -64,7 +64,7 @@ def solve_density(x, m, h, config: Config):
             break
     else:
         raise RuntimeError("density: the smoothing length did not converge in the setup")
-    if float(dens.info[1]) > tolerance_for(config.density_tolerance, dens.h.dtype):
+    if bool(unconverged(config, dens.info, jnp.asarray(False))):
         raise RuntimeError("density: the smoothing length did not converge in the setup "
                            f"(last relative change {float(dens.info[1]):.2e})")
     # headroom for an evolving flow: cells 25% wider than the search radius (h may grow

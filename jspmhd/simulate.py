@@ -61,7 +61,7 @@ from . import neighbours as _nb
 from ._config import Config
 from ._diagnostics import diagnostics_from
 from ._state import Particles, astype
-from .density import tolerance_for
+from .density import unconverged as _unconverged
 from .equations import _UNCONVERGED, check_particles, ensure_neighbours
 from .integrate import AbstractIntegrator, Rates, get_integrator
 
@@ -149,8 +149,7 @@ def _make_carry(particles, rates, deriv, config, t, step, dt, previous=None) -> 
     dtype = particles.x.dtype
     overflow = jnp.asarray(deriv.overflow, bool)
     stats = _nb_stats(deriv.neighbours)
-    unconverged = (deriv.density_info[1] > tolerance_for(config.density_tolerance, dtype)) & (
-        ~overflow)
+    unconverged = _unconverged(config, deriv.density_info, overflow)
     if previous is not None:
         overflow = overflow | previous.overflow
         stats = {k: jnp.maximum(v, previous.nb_stats[k]) for k, v in stats.items()}
