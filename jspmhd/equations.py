@@ -314,6 +314,16 @@ def _is_concrete(tree) -> bool:
     return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(tree))
 
 
+def _internal_energy_on_host(particles: Particles) -> np.ndarray:
+    """`internal_energy` at the cached density, in numpy (eager jax.numpy would compile each
+    operation)."""
+    energy = np.asarray(particles.energy)
+    if particles.energy_variable == "thermal":
+        return energy
+    v, Brho, rho = (np.asarray(a) for a in (particles.v, particles.Brho, particles.rho))
+    return energy - 0.5 * np.sum(v**2, axis=-1) - 0.5 * rho * np.sum(Brho**2, axis=-1)
+
+
 def check_particles(particles: Particles, config: Config) -> None:
     """Host-side validation of a state; raises ValueError naming the bad quantity."""
     n, ndim = particles.x.shape if particles.x.ndim == 2 else (None, None)
@@ -335,7 +345,7 @@ def check_particles(particles: Particles, config: Config) -> None:
     for name in ("m", "h", "rho"):
         if np.any(np.asarray(getattr(particles, name)) <= 0):
             raise ValueError(f"{name}: must be positive everywhere")
-    u = np.asarray(internal_energy(particles, particles.rho))
+    u = _internal_energy_on_host(particles)
     if np.any(u < 0):
         raise ValueError(f"u: internal energy must be >= 0 (min {u.min():.3g})")
     config.box.check_support(config.kernel.support * float(np.max(np.asarray(particles.h))))

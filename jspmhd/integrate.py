@@ -28,7 +28,7 @@ from jaxtyping import Array
 
 from ._config import Config
 from ._state import Particles
-from .equations import Derivatives, _derivatives, internal_energy
+from .equations import Derivatives, _derivatives_jit, internal_energy
 
 __all__ = [
     "AbstractIntegrator",
@@ -108,8 +108,11 @@ def with_cache(particles: Particles, deriv: Derivatives, config: Config) -> Part
 
 def evaluate(particles: Particles, config: Config) -> Derivatives:
     """One right-hand-side evaluation (the jit-able core of `jspmhd.equations.derivatives`; no host
-    checks, ``config.neighbours`` must be set)."""
-    return _derivatives(particles, config)
+    checks, ``config.neighbours`` must be set).
+
+    A jitted function: inside an outer trace (the run's init and its chunks) JAX traces it
+    once per argument signature and reuses that jaxpr."""
+    return _derivatives_jit(particles, config)
 
 
 class AbstractIntegrator(eqx.Module):

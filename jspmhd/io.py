@@ -1,9 +1,9 @@
-"""HDF5 output of runs (h5py): one file per run, flushed after every snapshot.
+"""HDF5 output of runs (h5py): one file per run, written crash-safely through a journal.
 
-Layout::
+Layout of a run file::
 
-    /                      attrs: jspmhd_version, problem, ndim, n_particles, dtype,
-                                  energy_variable, config (JSON), t_end, integrator,
+    /                      attrs: jspmhd_version, schema_version, problem, ndim, n_particles,
+                                  dtype, energy_variable, config (JSON), t_end, integrator,
                                   output_every, output_times, problem_parameters, ...
     /snapshots/000000      attrs: time, step, neighbours (JSON capacity)
         x (N, ndim), v (N, 3), B (N, 3), m, rho, u, P, h, divB (N,)
@@ -11,16 +11,27 @@ Layout::
         rates/ dvdt (N, 3), dBrhodt (N, 3), denergydt, dalphadt, dalphaBdt, dalphaudt (N,),
                dt ()                                      (the carried derivative: restart)
     /diagnostics           one resizable dataset per time series (time, step, dt, dt_max,
-                           energies, momentum (n, 3), ...), appended after every snapshot
+                           energies, momentum (n, 3), ...)
 
 The root ``config`` attribute is ``Config.parameters()`` plus ``box`` ({lower, upper,
 periodic}) and ``neighbours`` (the capacity at the start; every snapshot stores the one in
 use). JSON-valued attributes (dicts, lists, None) are stored as JSON strings and decoded by
 `read`.
+
+Crash safety: while a run writes ``run.h5`` it keeps a journal directory ``run.h5.parts``:
+``header.h5`` (the root attributes), an optional ``base.h5`` (a run file whose first
+``base_snapshots`` snapshots are in use, after a restart) and one part per snapshot
+(``000012.h5``: the snapshot group and the diagnostics rows since the previous one). Every
+file there is written under a temporary name, synced and renamed, so a process killed at
+any moment (SIGKILL, out of memory, a batch system's limit, a power cut) leaves only whole
+files. `Writer.close` writes the single run file from the journal (atomically) and removes
+the journal. `read` and the other readers read a journal, when there is one, as if it were
+the file; `jspmhd.resume` continues it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -46,6 +57,10 @@ __all__ = [
     "read_snapshot",
     "truncate_copy",
 ]
+
+# 1: the single-file layout without a schema_version attribute; 2: the same layout, written
+# through the journal (readers of 2 read 1)
+SCHEMA_VERSION = 2
 
 _RATES = ("dvdt", "dBrhodt", "denergydt", "dalphadt", "dalphaBdt", "dalphaudt")
 _STATE = ("x", "v", "m", "Brho", "energy", "h", "rho", "alpha", "alpha_B", "alpha_u", "fixed")
@@ -125,41 +140,61 @@ def _version() -> str:
 
 
 class Writer:
-    """Writes one run's HDF5 file (see the module doc); every write is flushed.
+    """Writes one run's output crash-safely (see the module doc): a journal directory while
+    the run goes on, consolidated into the single run file by `close`.
+
+    Every snapshot is one part file, written to a temporary name, synced and renamed, so that
+    a killed process leaves only whole parts; `read` and friends read the journal of an
+    unfinished run as if it were the file.
 
     Args:
-        path: file path (created or overwritten; with ``append`` opened for appending).
+        path: the run file (created or replaced at `close`; until then ``path + ".parts"``).
         config: the run's `Config` (stored in the root ``config`` attribute).
         problem: problem name (root attribute).
         attrs: extra root attributes (JSON-encoded if dicts, lists or None).
-        append: continue an existing file (restart): its root attributes are kept, except
-            those given in ``attrs``.
+        append: continue the journal that `truncate_copy` prepared (restart): its root
+            attributes are kept, except those given in ``attrs``.
+        fsync: sync every part to disk before it counts (a power cut loses nothing written).
     """
 
     def __init__(self, path, *, config: Config, problem: str | None = None,
-                 attrs: dict | None = None, append: bool = False):
+                 attrs: dict | None = None, append: bool = False, fsync: bool = True):
         self.path = str(path)
-        self.file = h5py.File(self.path, "a" if append else "w")
-        a = self.file.attrs
-        if not append:
-            a["jspmhd_version"] = _version()
-            a["problem"] = problem or ""
-            a["ndim"] = config.ndim
-            a["energy_variable"] = config.energy_variable
-            a["config"] = json.dumps(config_to_dict(config))
+        self.journal = journal_path(path)
+        self.fsync = fsync
+        self.closed = False
+        if append:
+            if not self.journal.is_dir():
+                raise ValueError(f"{self.path}: no journal to append to (truncate_copy first)")
+            with _Source(self.path) as src:
+                root = dict(src.raw_attrs)
+                self.n_snapshots = len(src.groups)
+                if src.base_snapshots is not None:
+                    root["base_snapshots"] = src.base_snapshots
+        else:
+            _remove_dir(self.journal)
+            self.journal.mkdir(parents=True)
+            root = {"jspmhd_version": _version(), "schema_version": SCHEMA_VERSION,
+                    "problem": problem or "", "ndim": config.ndim,
+                    "energy_variable": config.energy_variable,
+                    "config": json.dumps(config_to_dict(config))}
+            self.n_snapshots = 0
+        root["schema_version"] = SCHEMA_VERSION
         for key, value in (attrs or {}).items():
-            a[key] = _encode(value)
-        self.file.require_group("snapshots")
-        self.file.require_group("diagnostics")
-        self.file.flush()
+            root[key] = _encode(value)
+        self.attrs = root
+        self._write_header()
 
-    @property
-    def n_snapshots(self) -> int:
-        return len(self.file["snapshots"]) if self.file.id.valid else 0
+    def _write_header(self) -> None:
+        def fill(f):
+            for key, value in self.attrs.items():
+                f.attrs[key] = value
+        _atomic_h5(self.journal / _HEADER, fill, self.fsync)
 
     def write_snapshot(self, particles: Particles, *, time: float, step: int,
-                       config: Config | None = None, div_B=None, rates=None) -> int:
-        """Append a snapshot; returns its index.
+                       config: Config | None = None, div_B=None, rates=None,
+                       rows: dict | None = None) -> int:
+        """Write a snapshot (one part file, atomically); returns its index.
 
         Args:
             particles: the state (its cache h, rho, pressure is what is written).
@@ -167,56 +202,293 @@ class Writer:
             config: the config in use (its neighbour capacity is stored; restart needs it).
             div_B: per-particle SPH div B (N,) of the last evaluation (optional).
             rates: the carried `jspmhd.integrate.Rates` (optional; restart needs them).
+            rows: the diagnostics rows since the previous snapshot (dict of arrays with a
+                common leading length), stored with it.
         """
-        f = self.file
-        if "ndim" in f.attrs and "n_particles" not in f.attrs:
-            f.attrs["n_particles"] = particles.n
-            f.attrs["dtype"] = str(np.asarray(particles.x).dtype)
+        if "n_particles" not in self.attrs:
+            self.attrs["n_particles"] = particles.n
+            self.attrs["dtype"] = str(np.asarray(particles.x).dtype)
+            self._write_header()
         index = self.n_snapshots
-        g = f["snapshots"].create_group(f"{index:06d}")
-        g.attrs["time"] = float(time)
-        g.attrs["step"] = int(step)
-        if config is not None:
-            g.attrs["neighbours"] = json.dumps(_capacity_to_dict(config.neighbours))
-        data = {name: getattr(particles, name) for name in _STATE}
-        data.update(B=particles.B, u=particles.u, P=particles.pressure)
+        data = {name: np.asarray(getattr(particles, name)) for name in _STATE}
+        data.update(B=data["Brho"] * data["rho"][:, None],
+                    u=_internal_energy(data, particles.energy_variable),
+                    P=np.asarray(particles.pressure))
         if div_B is not None:
-            data["divB"] = div_B
-        for name, value in data.items():
-            g.create_dataset(name, data=np.asarray(value))
-        if rates is not None:
-            r = g.create_group("rates")
-            for name in _RATES:
-                r.create_dataset(name, data=np.asarray(getattr(rates, name)))
-            r.create_dataset("dt", data=np.asarray(rates.dt))
-        f.flush()
+            data["divB"] = np.asarray(div_B)
+
+        def fill(f):
+            g = f.create_group(_PART_GROUP)
+            g.attrs["time"] = float(time)
+            g.attrs["step"] = int(step)
+            if config is not None:
+                g.attrs["neighbours"] = json.dumps(_capacity_to_dict(config.neighbours))
+            for name, value in data.items():
+                g.create_dataset(name, data=value)
+            if rates is not None:
+                r = g.create_group("rates")
+                for name in _RATES:
+                    r.create_dataset(name, data=np.asarray(getattr(rates, name)))
+                r.create_dataset("dt", data=np.asarray(rates.dt))
+            d = f.create_group("diagnostics")
+            for key, value in (rows or {}).items():
+                d.create_dataset(key, data=np.asarray(value))
+
+        _write_part(self.journal / _part_name(index), fill, self.fsync)
+        self.n_snapshots = index + 1
         return index
 
-    def append_diagnostics(self, rows: dict[str, np.ndarray]) -> None:
-        """Append rows (dict of arrays with a common leading length) to /diagnostics."""
-        g = self.file["diagnostics"]
-        for key, value in rows.items():
-            value = np.asarray(value)
-            if key not in g:
-                g.create_dataset(key, data=value, maxshape=(None,) + value.shape[1:],
-                                 chunks=(1024,) + value.shape[1:])
-            else:
-                ds = g[key]
-                n = ds.shape[0]
-                ds.resize(n + value.shape[0], axis=0)
-                ds[n:] = value
-        self.file.flush()
-
     def close(self) -> None:
-        if self.file.id.valid:
-            self.file.flush()
-            self.file.close()
+        """Consolidate the journal into the run file (atomically) and remove it. On an error
+        (e.g. a full disk) the journal is kept, still readable and resumable, and OSError
+        is raised."""
+        if self.closed:
+            return
+        self.closed = True
+        consolidate(self.path, fsync=self.fsync)
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.close()
+
+
+# --------------------------------------------------------------------------------------
+# the journal of a run (crash-safe writing) and the reader that sees journals and files alike
+
+_HEADER = "header.h5"
+_BASE = "base.h5"
+_PART_GROUP = "snapshot"
+
+
+def journal_path(path) -> Path:
+    """The journal directory of run file ``path`` (``path + ".parts"``): it exists while a
+    run writes and after a run was killed; `read` prefers it to the file."""
+    return Path(str(path) + ".parts")
+
+
+def _part_name(index: int) -> str:
+    return f"{index:06d}.h5"
+
+
+def _sync_dir(path: Path) -> None:
+    try:
+        fd = os.open(str(path), os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _atomic_h5(target: Path, fill, fsync: bool) -> None:
+    """Write an HDF5 file through ``fill(h5py.File)`` to a temporary name, sync it, and rename
+    it to ``target`` (readers see the old file or the whole new one, never a part)."""
+    target = Path(target)
+    tmp = target.with_name(target.name + ".tmp")
+    try:
+        with h5py.File(tmp, "w") as f:
+            fill(f)
+        if fsync:
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    if fsync:
+        _sync_dir(target.parent)
+
+
+def _write_part(target: Path, fill, fsync: bool) -> None:
+    """One snapshot part (`_atomic_h5`; a seam for tests that simulate a full disk)."""
+    _atomic_h5(target, fill, fsync)
+
+
+def _internal_energy(data: dict, energy_variable: str) -> np.ndarray:
+    if energy_variable == "thermal":
+        return data["energy"]
+    return (data["energy"] - 0.5 * np.sum(data["v"] ** 2, axis=-1)
+            - 0.5 * data["rho"] * np.sum(data["Brho"] ** 2, axis=-1))
+
+
+class _Source:
+    """An open run: a run file, or the journal of an unfinished run (header, an optional
+    base file with ``base_snapshots`` of its snapshots in use, then parts 000000.h5, ...).
+
+    Attributes: raw_attrs (root attributes as stored), groups (the snapshot groups in order),
+    journal (bool), files (the open h5py files).
+    """
+
+    def __init__(self, path):
+        self.path = str(path)
+        self.files: list[h5py.File] = []
+        journal = journal_path(path)
+        # a journal counts once its header or base is in place (a kill between creating the
+        # directory and writing them leaves an empty one: the file, if any, is the run)
+        self.journal = journal.is_dir() and ((journal / _HEADER).exists()
+                                             or (journal / _BASE).exists())
+        self.base_snapshots = None
+        try:
+            if self.journal:
+                self._open_journal()
+            else:
+                f = self._open_file(self.path, missing="no such file")
+                self._check_run(f, self.path)
+                self.raw_attrs = dict(f.attrs)
+                snaps = f["snapshots"]
+                self.groups = [snaps[k] for k in sorted(snaps)]
+                self.diag_sources = [(f.get("diagnostics", {}), None)]
+        except BaseException:
+            self.close()
+            raise
+
+    def _open_file(self, path, missing):
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"{path}: {missing}")
+        try:
+            f = h5py.File(path, "r")
+        except OSError as err:
+            reason = str(err).split("(", 1)[-1].rstrip(")") if "(" in str(err) else str(err)
+            raise ValueError(f"{path}: not a readable HDF5 file ({reason})") from None
+        self.files.append(f)
+        return f
+
+    def _check_run(self, f, path, snapshots: bool = True) -> None:
+        if "jspmhd_version" not in f.attrs:
+            raise ValueError(f"{path}: not a jspmhd run file (no jspmhd_version attribute)")
+        version = int(f.attrs.get("schema_version", 1))
+        if version > SCHEMA_VERSION:
+            raise ValueError(
+                f"{path}: written by jspmhd {_decode(f.attrs['jspmhd_version'])} in file schema "
+                f"{version}; this jspmhd ({_version()}) reads schema <= {SCHEMA_VERSION}: "
+                "upgrade jspmhd")
+        if snapshots and "snapshots" not in f:
+            raise ValueError(f"{path}: not a jspmhd run file (no /snapshots group)")
+
+    def _open_journal(self):
+        journal = journal_path(self.path)
+        base_attrs: dict = {}
+        self.groups, self.diag_sources = [], []
+        base = journal / _BASE
+        n_base = 0
+        header = None
+        if (journal / _HEADER).exists():
+            header = self._open_file(str(journal / _HEADER), "no such file")
+            self._check_run(header, str(journal / _HEADER), snapshots=False)
+        if base.exists():
+            f = self._open_file(str(base), "no such file")
+            self._check_run(f, str(base))
+            base_attrs = dict(f.attrs)
+            snaps = f["snapshots"]
+            names = sorted(snaps)
+            use = len(names)
+            if header is not None and "base_snapshots" in header.attrs:
+                use = min(use, int(header.attrs["base_snapshots"]))
+            self.groups = [snaps[k] for k in names[:use]]
+            n_base = use
+            last_step = int(self.groups[-1].attrs["step"]) if self.groups else -1
+            self.diag_sources.append((f.get("diagnostics", {}), last_step))
+        self.raw_attrs = {**base_attrs, **(dict(header.attrs) if header is not None else {})}
+        self.raw_attrs.pop("base_snapshots", None)
+        self.base_snapshots = n_base if base.exists() else None
+        index = n_base
+        while (journal / _part_name(index)).exists():
+            try:
+                f = h5py.File(journal / _part_name(index), "r")
+            except OSError:
+                break  # a part damaged outside our control (e.g. no fsync): stop before it
+            self.files.append(f)
+            self.groups.append(f[_PART_GROUP])
+            self.diag_sources.append((f["diagnostics"], None))
+            index += 1
+
+    @property
+    def attrs(self) -> dict:
+        return {k: _decode(v) for k, v in self.raw_attrs.items()}
+
+    def diagnostics(self) -> dict[str, np.ndarray]:
+        """The time series: every source's rows (the base's up to its last used step)."""
+        pieces: dict[str, list] = {}
+        for group, last_step in self.diag_sources:
+            keep = None
+            if last_step is not None and "step" in group:
+                keep = int(np.sum(group["step"][()] <= last_step))
+            for key, ds in group.items():
+                value = ds[()]
+                pieces.setdefault(key, []).append(value if keep is None else value[:keep])
+        return {k: np.concatenate(v) for k, v in pieces.items()}
+
+    def close(self) -> None:
+        for f in self.files:
+            with contextlib.suppress(Exception):
+                f.close()
+        self.files = []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _write_run_file(target: Path, src: _Source, fsync: bool, n: int | None = None) -> None:
+    """The single-file form of ``src`` (its first ``n`` snapshots, all if None, and their
+    diagnostics rows), written atomically to ``target``."""
+    groups = src.groups if n is None else src.groups[:n]
+    diag = src.diagnostics()
+    if n is not None and groups and "step" in diag:
+        keep = int(np.sum(diag["step"] <= int(groups[-1].attrs["step"])))
+        diag = {k: v[:keep] for k, v in diag.items()}
+
+    def fill(f):
+        for key, value in src.raw_attrs.items():
+            f.attrs[key] = value
+        f.attrs["schema_version"] = SCHEMA_VERSION
+        snaps = f.create_group("snapshots")
+        for i, g in enumerate(groups):
+            g.file.copy(g, snaps, name=f"{i:06d}")
+        d = f.create_group("diagnostics")
+        for key, value in diag.items():
+            d.create_dataset(key, data=value, maxshape=(None,) + value.shape[1:], chunks=True)
+
+    _atomic_h5(target, fill, fsync)
+
+
+def consolidate(path, *, fsync: bool = True) -> bool:
+    """Turn the journal of run ``path`` (an unfinished or killed run) into the single run file,
+    atomically, and remove the journal. Returns False if there was no journal.
+
+    Raises OSError (the journal is kept, still readable) if the file cannot be written.
+    """
+    journal = journal_path(path)
+    if not journal.is_dir():
+        return False
+    try:
+        with _Source(path) as src:
+            _write_run_file(Path(path), src, fsync)
+    except OSError as err:
+        raise OSError(f"{path}: could not write the run file ({err.strerror or err}); the "
+                      f"run is kept in {journal} (readable; resume it to finish)") from None
+    _remove_dir(journal)
+    return True
+
+
+def _remove_dir(path: Path) -> None:
+    """Remove a journal: renamed first (atomic), so that a kill while it is deleted never
+    leaves a partial journal that readers would take for the run."""
+    if not path.exists():
+        return
+    trash = path.with_name(path.name + ".old")
+    if trash.exists():
+        shutil.rmtree(trash, ignore_errors=True)
+    os.replace(path, trash)
+    shutil.rmtree(trash, ignore_errors=True)
 
 
 @dataclasses.dataclass
@@ -230,12 +502,15 @@ class RunData:
             datasets (x, v, B, m, rho, u, P, h, divB, Brho, energy, alpha, alpha_B, alpha_u,
             fixed) and ``rates`` (dict) if stored; only time/step if read without arrays.
         diagnostics: dict of numpy arrays (time series).
+        unfinished: True if it was read from the journal of a run that has not finished
+            (killed, or still running): `jspmhd.resume` continues it.
     """
 
     path: str
     attrs: dict[str, Any]
     snapshots: list[dict[str, Any]]
     diagnostics: dict[str, np.ndarray]
+    unfinished: bool = False
 
     @property
     def times(self) -> np.ndarray:
@@ -275,33 +550,21 @@ def _snapshot(g: h5py.Group, arrays: bool) -> dict[str, Any]:
     return s
 
 
-def _open(path) -> h5py.File:
-    path = str(path)
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"{path}: no such file")
-    try:
-        return h5py.File(path, "r")
-    except OSError as err:
-        raise ValueError(f"{path}: not a readable HDF5 file ({err})") from None
-
-
 def read(path, *, snapshots: bool = True) -> RunData:
-    """Read a run file.
+    """Read a run file (or the journal of an unfinished or killed run, see `Writer`).
 
     Args:
         path: the HDF5 file.
         snapshots: load the snapshot arrays (False: only their time and step).
 
     Returns: `RunData` (attrs, snapshots, diagnostics).
-    Raises: FileNotFoundError, or ValueError if it is not a jspmhd run file.
+    Raises: FileNotFoundError, or ValueError (one line) if it is not a readable jspmhd run
+    file (truncated, foreign, or from a newer file schema).
     """
-    with _open(path) as f:
-        if "snapshots" not in f or "jspmhd_version" not in f.attrs:
-            raise ValueError(f"{path}: not a jspmhd run file (no /snapshots group)")
-        attrs = {k: _decode(v) for k, v in f.attrs.items()}
-        snaps = [_snapshot(f["snapshots"][k], snapshots) for k in sorted(f["snapshots"])]
-        diag = {k: ds[()] for k, ds in f.get("diagnostics", {}).items()}
-    return RunData(path=str(path), attrs=attrs, snapshots=snaps, diagnostics=diag)
+    with _Source(path) as src:
+        snaps = [_snapshot(g, snapshots) for g in src.groups]
+        return RunData(path=str(path), attrs=src.attrs, snapshots=snaps,
+                       diagnostics=src.diagnostics(), unfinished=src.journal)
 
 
 def _particles(s: dict, energy_variable: str) -> Particles:
@@ -326,11 +589,8 @@ def _index(n: int, index: int, path) -> int:
 
 def read_snapshot(path, index: int = -1) -> dict[str, Any]:
     """One snapshot of a run file with its arrays (a dict as in `RunData.snapshots`)."""
-    with _open(path) as f:
-        if "snapshots" not in f:
-            raise ValueError(f"{path}: not a jspmhd run file (no /snapshots group)")
-        names = sorted(f["snapshots"])
-        return _snapshot(f["snapshots"][names[_index(len(names), index, path)]], True)
+    with _Source(path) as src:
+        return _snapshot(src.groups[_index(len(src.groups), index, path)], True)
 
 
 def load_particles(path, index: int = -1) -> tuple[Particles, Config | None]:
@@ -363,21 +623,43 @@ def load_restart(path, index: int = -1) -> dict[str, Any]:
     )
 
 
-def truncate_copy(src, dst, index: int) -> None:
-    """Make ``dst`` a copy of run file ``src`` that ends at snapshot ``index``: later
-    snapshots and the diagnostics rows after that snapshot's step are removed (in place if
-    ``dst`` is ``src``)."""
-    if Path(src).resolve() != Path(dst).resolve():
-        shutil.copyfile(src, dst)
-    with h5py.File(str(dst), "a") as f:
-        snaps = f["snapshots"]
-        names = sorted(snaps)
-        step = int(snaps[names[index]].attrs["step"])
-        for name in names[index + 1:]:
-            del snaps[name]
-        diag = f["diagnostics"]
-        if "step" in diag:
-            keep = int(np.sum(diag["step"][()] <= step))
-            for ds in diag.values():
-                ds.resize(keep, axis=0)
-        f.flush()
+def truncate_copy(src, dst, index: int, *, fsync: bool = True) -> None:
+    """Prepare the journal of run ``dst`` so that it holds snapshots 0..``index`` of run
+    ``src`` and their diagnostics rows, ready for ``Writer(dst, append=True)`` (a restart).
+
+    In place (``dst`` is ``src``) nothing is copied: a run file becomes the journal's base
+    (renamed), and a journal drops its parts after ``index``. Every step leaves a readable
+    run behind if the process is killed.
+    """
+    same = Path(src).resolve() == Path(dst).resolve()
+    journal = journal_path(dst)
+    with _Source(src) as source:
+        n = len(source.groups)
+        index = _index(n, index, src)
+        attrs = dict(source.raw_attrs)
+        was_journal = source.journal
+        n_base = source.base_snapshots
+        if not same:
+            _remove_dir(journal)
+            journal.mkdir(parents=True)
+            _write_run_file(journal / _BASE, source, fsync, n=index + 1)
+            n_base = index + 1
+    if same and not was_journal:
+        journal.mkdir(parents=True, exist_ok=True)
+        os.replace(src, journal / _BASE)  # O(1); the base file is never modified
+        n_base = n
+    if same and was_journal:
+        # the parts after index (and stray ones), the last first: a kill on the way leaves
+        # a contiguous run of parts, i.e. a shorter but consistent run
+        later = [int(p.stem) for p in journal.glob("[0-9]*.h5") if p.stem.isdigit()]
+        for k in sorted((k for k in later if k > index), reverse=True):
+            (journal / _part_name(k)).unlink()
+    header = dict(attrs)
+    if n_base is not None:
+        header["base_snapshots"] = min(n_base, index + 1)
+
+    def fill(f):
+        for key, value in header.items():
+            f.attrs[key] = value
+
+    _atomic_h5(journal / _HEADER, fill, fsync)

@@ -28,6 +28,13 @@ __all__ = [
 ]
 
 
+@eqx.filter_jit
+def _shape_on_host(kernel, q):
+    """``kernel.shape(q)`` as one compiled program (for host-side sums over numpy arrays;
+    eager jax.numpy would compile each operation)."""
+    return kernel.shape(q)
+
+
 @functools.cache
 def _normalisation(kernel_cls: type, ndim: int) -> float:
     """sigma_nu = 1 / integral of w(|q|) d^nu q, by Gauss-Legendre on each unit interval
@@ -38,8 +45,8 @@ def _normalisation(kernel_cls: type, ndim: int) -> float:
     for k in range(int(np.ceil(kernel.support))):
         a, b = k, min(k + 1.0, kernel.support)
         q = 0.5 * (b - a) * nodes + 0.5 * (a + b)
-        with jax.ensure_compile_time_eval():
-            wq = np.asarray(kernel.shape(jnp.asarray(q)), dtype=np.float64)
+        with jax.ensure_compile_time_eval():  # also when first called inside a trace
+            wq = np.asarray(_shape_on_host(kernel, q), dtype=np.float64)
         surface = {1: 2.0, 2: 2.0 * np.pi * q, 3: 4.0 * np.pi * q**2}[ndim]
         total += 0.5 * (b - a) * np.sum(weights * wq * surface)
     return float(1.0 / total)  # a Python float: weakly typed, keeps float32 runs float32

@@ -35,7 +35,27 @@ _SETUP_SKIN = 0.5
 def _density_pass(capacity, x, m, h, config: Config):
     nl = _nb.build(capacity, x, h, config.box)
     _, _, dens = density_on_list(x, m, nl.dense(), h, config, skin=capacity.skin)
-    return dens, nl.overflow
+    return dens, nl.overflow, unconverged(config, dens.info, nl.overflow)
+
+
+@eqx.filter_jit
+def _assemble(config: Config, x, m, v, B, u, P, h, rho, fixed) -> Particles:
+    """The `Particles` of a solved state (one compiled program: eager jax.numpy would compile
+    every operation); exactly one of u and P is given."""
+    if u is None:
+        u = config.eos.internal_energy(rho, P)
+    Brho = B / rho[:, None]
+    if config.energy_variable == "total":
+        energy = u + 0.5 * jnp.sum(v**2, axis=-1) + 0.5 * jnp.sum(B**2, axis=-1) / rho
+    else:
+        energy = u
+    n = x.shape[0]
+    return Particles(
+        x=x, v=v, m=m, Brho=Brho, energy=energy, h=h, rho=rho,
+        pressure=config.eos.pressure(rho, u), fixed=fixed,
+        alpha=config.viscosity.initial(n), alpha_B=config.resistivity.initial(n),
+        alpha_u=config.conductivity.initial(n), energy_variable=config.energy_variable,
+    )
 
 
 def solve_density(x, m, h, config: Config):
@@ -45,11 +65,11 @@ def solve_density(x, m, h, config: Config):
 
     Returns: (h, rho, omega, capacity) with the neighbour capacity sized for the result.
     """
-    x, m, h = jnp.asarray(x), jnp.asarray(m), jnp.asarray(h)
+    x, m, h = np.asarray(x), np.asarray(m), np.asarray(h)
     kernel, box = config.kernel, config.box
     cfg = config.replace(neighbours=None)
     for _ in range(20):
-        support = kernel.support * float(jnp.max(h))
+        support = kernel.support * float(np.max(h))
         box.check_support(support * 1.1)
         # as wide as the box allows, up to _SETUP_SKIN
         periodic = [float(L) for L, p in zip(np.asarray(box.size), box.periodic) if p]
@@ -58,15 +78,16 @@ def solve_density(x, m, h, config: Config):
         # a wide skin: h may double in one pass (a first guess far from the solution
         # converges in one or two passes instead of creeping up by the run's skin)
         capacity = _nb.size(x, h, box, support=kernel.support, skin=skin, quantile=None)
-        dens, overflow = _density_pass(capacity, x, m, h, cfg)
-        h = dens.h
-        if float(dens.info[2]) == 0.0 and not bool(overflow):
+        dens, overflow, failed = _density_pass(capacity, x, m, h, cfg)
+        h = np.asarray(dens.h)
+        info = np.asarray(dens.info)
+        if info[2] == 0.0 and not bool(overflow):
             break
     else:
         raise RuntimeError("density: the smoothing length did not converge in the setup")
-    if bool(unconverged(config, dens.info, jnp.asarray(False))):
+    if bool(failed):
         raise RuntimeError("density: the smoothing length did not converge in the setup "
-                           f"(last relative change {float(dens.info[1]):.2e})")
+                           f"(last relative change {float(info[1]):.2e})")
     # headroom for an evolving flow: cells 25% wider than the search radius (h may grow
     # that much before the grid must be rebuilt) and 1.5x the counted neighbours
     capacity = _nb.size(x, h, box, support=kernel.support, cell_margin=1.25)
@@ -113,20 +134,10 @@ def make_particles(
     h, rho = np.asarray(h), np.asarray(rho)
     if (u is None) == (P is None):
         raise ValueError("make_particles: give exactly one of u and P")
-    if u is None:
-        u = config.eos.internal_energy(rho, np.broadcast_to(np.asarray(P, float), (n,)))
-    u = np.broadcast_to(np.asarray(u, dtype=float), (n,))
-    Brho = B / rho[:, None]
-    if config.energy_variable == "total":
-        energy = u + 0.5 * np.sum(v**2, axis=-1) + 0.5 * np.sum(B**2, axis=-1) / rho
+    if u is not None:
+        u = np.broadcast_to(np.asarray(u, dtype=float), (n,))
     else:
-        energy = u
+        P = np.broadcast_to(np.asarray(P, dtype=float), (n,))
     fixed = np.zeros((n,), bool) if fixed is None else np.asarray(fixed, bool)
-    arrays = dict(x=x, v=v, m=m, Brho=Brho, energy=energy, h=h, rho=rho,
-                  pressure=config.eos.pressure(rho, u), fixed=fixed)
-    particles = Particles(
-        **{k: jnp.asarray(a) for k, a in arrays.items()},
-        alpha=config.viscosity.initial(n), alpha_B=config.resistivity.initial(n),
-        alpha_u=config.conductivity.initial(n), energy_variable=config.energy_variable,
-    )
+    particles = _assemble(config, x, m, v, B, u, P, h, rho, fixed)
     return particles, config.replace(neighbours=capacity)

@@ -375,7 +375,8 @@ def output_grid(t_start: float, t_end: float, output_every: float | None = None,
 
 
 class _Progress:
-    """Progress on stderr: a one-line bar on a terminal, plain log lines otherwise.
+    """Progress: a tqdm bar on stderr when it is a terminal, otherwise one log line per
+    snapshot (the CLI's log flushes every line, so a file or pipe sees them as they come).
 
     Rates and the ETA are measured from the end of the first chunk (after compilation)."""
 
@@ -386,10 +387,15 @@ class _Progress:
         self.log = log
         self.base = None  # (wall time, t, steps) of the reference point
         self.calls = 0
-        self.drawn = False
+        self.bar = None
+        if self.tty:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=float(t_end - t_start), unit="t", file=sys.stderr,
+                            bar_format="{l_bar}{bar}| t = {postfix}", dynamic_ncols=True,
+                            leave=True)
 
     def _line(self, t, steps):
-        frac = (t - self.t_start) / max(self.t_end - self.t_start, 1e-300)
         rate, eta = "?", "?"
         if self.base is not None:
             wall0, t0, steps0 = self.base
@@ -397,36 +403,32 @@ class _Progress:
             if elapsed > 0 and t > t0:
                 rate = f"{self.n * (steps - steps0) / elapsed:.3g}"
                 eta = f"{elapsed * (self.t_end - t) / (t - t0):.0f} s"
-        return frac, (f"t = {t:.4g}/{self.t_end:.4g}  steps {steps}  "
-                      f"{rate} particle-steps/s  ETA {eta}")
+        return (f"t = {t:.4g}/{self.t_end:.4g}  steps {steps}  "
+                f"{rate} particle-steps/s  ETA {eta}")
 
     def update(self, t, steps):
         """Called after every chunk (and once before the first)."""
         self.calls += 1
         if self.calls <= 2:
             self.base = (_time.perf_counter(), t, steps)
-        if not self.tty:
-            return
-        frac, text = self._line(t, steps)
-        width = 24
-        full = int(round(width * min(max(frac, 0.0), 1.0)))
-        sys.stderr.write(f"\r[{'#' * full}{'.' * (width - full)}] {100 * frac:5.1f}%  {text} ")
-        sys.stderr.flush()
-        self.drawn = True
+        if self.bar is not None:
+            self.bar.n = min(float(t - self.t_start), self.bar.total)
+            self.bar.set_postfix_str(self._line(t, steps)[4:], refresh=False)
+            self.bar.refresh()
 
     def clear(self):
-        """End the bar's line before other output."""
-        if self.drawn:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
-            self.drawn = False
+        """Make room for a log line (the bar is redrawn below it)."""
+        if self.bar is not None:
+            self.bar.clear()
 
     def snapshot(self, index, t, steps):
         if self.enabled and not self.tty:
-            self.log(f"snapshot {index}: {self._line(t, steps)[1]}")
+            self.log(f"snapshot {index}: {self._line(t, steps)}")
 
     def close(self):
-        self.clear()
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
 
 
 _COMPILED: dict = {}
@@ -579,6 +581,27 @@ def _concat(series: list[dict]) -> dict:
     return {k: np.concatenate([s[k] for s in series]) for k in series[0]}
 
 
+def _print_flushed(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def _write(writer, carry: _Carry, config: Config, rows: dict) -> None:
+    """The snapshot of ``carry`` and the diagnostics rows since the last one; a failed write
+    (e.g. a full disk) raises one OSError that says what the output still holds."""
+    index = writer.n_snapshots
+    try:
+        writer.write_snapshot(carry.particles, time=float(carry.t), step=int(carry.step),
+                              config=config, div_B=carry.div_B, rates=carry.rates,
+                              rows=rows or None)
+    except OSError as err:
+        reason = getattr(err, "strerror", None) or str(err).splitlines()[0]
+        held = f"snapshots 0-{index - 1}" if index else "no snapshot"
+        raise OSError(
+            f"{writer.path}: could not write snapshot {index} at t = {float(carry.t):.6g} "
+            f"({reason}); the output holds {held} (readable; free space and resume it)"
+        ) from None
+
+
 def run(
     particles: Particles,
     config: Config,
@@ -589,7 +612,7 @@ def run(
     out=None,
     progress: bool = True,
     problem: str | None = None,
-    log: Callable[[str], object] | None = print,
+    log: Callable[[str], object] | None = _print_flushed,
     integrator: AbstractIntegrator | str | None = None,
     steps_per_chunk: int = 64,
     capacity_multiplier: float = 1.5,
@@ -694,9 +717,7 @@ def run(
             index = 0
             series.append(_single_row(carry.row))
             if writer is not None:
-                writer.write_snapshot(carry.particles, time=0.0, step=0, config=config,
-                                      div_B=carry.div_B, rates=carry.rates)
-                writer.append_diagnostics(series[-1])
+                _write(writer, carry, config, series[-1])
             if callback is not None:
                 callback(0, carry.particles, 0.0)
 
@@ -743,11 +764,7 @@ def run(
             chunk_rows = _concat(new_rows)
             series.append(chunk_rows)
             if writer is not None:
-                writer.write_snapshot(carry.particles, time=float(carry.t),
-                                      step=int(carry.step), config=config, div_B=carry.div_B,
-                                      rates=carry.rates)
-                if chunk_rows:
-                    writer.append_diagnostics(chunk_rows)
+                _write(writer, carry, config, chunk_rows)
             bar.snapshot(index, float(carry.t), int(carry.step))
             if callback is not None:
                 callback(index, carry.particles, float(carry.t))
@@ -759,7 +776,13 @@ def run(
         raise
     finally:
         if writer is not None:
-            writer.close()
+            failing = sys.exc_info()[0] is not None
+            try:
+                writer.close()
+            except OSError as err:
+                if not failing:
+                    raise
+                say(str(err))  # the run's own error is the one raised
 
     wall = _time.perf_counter() - wall0
     steps = int(carry.step) - int(restart.get("step", 0))
@@ -800,6 +823,13 @@ def resume(path, t_end: float | None = None, *, index: int = -1, out=None, **kwa
     if t_end is None:
         t_end = float(attrs["t_end"])
     target = path if out is None else out
+    log = kwargs.get("log", print)
+    if out is None and float(t_end) <= float(state["time"]) and _io.consolidate(path):
+        # a run killed after its last snapshot, before its file was written: finish that
+        if log is not None:
+            log(f"{path}: the run had reached t = {float(state['time']):.6g}; wrote its file "
+                "from the journal")
+        return state["particles"], _io.read(path, snapshots=False).diagnostics
     _io.truncate_copy(path, target, state["index"])
     series = [_io.read(target, snapshots=False).diagnostics]
     restart = dict(

@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 
+import equinox as eqx
 import numpy as np
 
 from .._config import Config
@@ -81,6 +82,13 @@ def jump_profile(x, x0: float, width: float) -> np.ndarray:
     return 0.5 * (1.0 + np.tanh((x - x0) / width))
 
 
+@eqx.filter_jit
+def _value_on_host(kernel, r, h, ndim):
+    """``kernel.value(r, h, ndim)`` as one compiled program (eager jax.numpy would compile
+    each operation)."""
+    return kernel.value(r, h, ndim)
+
+
 def lattice_density_factor(kernel, hfact: float, spacing=(1.0,)) -> float:
     """The ratio s = rho_SPH / (m / V_cell) of the self-consistent SPH density of an infinite
     rectangular lattice (cell edges ``spacing``, one per dimension) to its nominal density;
@@ -89,8 +97,6 @@ def lattice_density_factor(kernel, hfact: float, spacing=(1.0,)) -> float:
     Solves s = V_cell sum_j W(|r_j|, h) with h = hfact (V_cell / s)^(1/ndim) (the grad-h
     density), so that masses m = rho V_cell / s give a solved density of exactly rho.
     """
-    import jax.numpy as jnp
-
     d = np.asarray(spacing, dtype=float).ravel()
     ndim = len(d)
     scale = float(np.prod(d)) ** (1.0 / ndim)
@@ -102,7 +108,7 @@ def lattice_density_factor(kernel, hfact: float, spacing=(1.0,)) -> float:
         axes = [np.arange(-k, k + 1) * di for k, di in zip(reach, d)]
         grid = np.meshgrid(*axes, indexing="ij")
         r = np.sqrt(sum(g.ravel() ** 2 for g in grid))
-        s_new = float(np.sum(np.asarray(kernel.value(jnp.asarray(r), h, ndim))))
+        s_new = float(np.sum(np.asarray(_value_on_host(kernel, r, np.asarray(h), ndim))))
         if abs(s_new - s) < 1e-15:
             break
         s = s_new
