@@ -14,7 +14,7 @@ from _common import parser, paths  # noqa: E402
 
 from jspmhd.problems import blast_wave  # noqa: E402
 from jspmhd.render import render_grid  # noqa: E402
-from jspmhd.simulate import run  # noqa: E402
+from jspmhd.simulation import run  # noqa: E402
 from jspmhd.validation import closest_pair, energy_error, shock_radius  # noqa: E402
 
 

@@ -20,7 +20,7 @@ from jspmhd.problems.brio_wu import (  # noqa: E402
     BRIO_WU_RIGHT,
     brio_wu,
 )
-from jspmhd.simulate import run  # noqa: E402
+from jspmhd.simulation import run  # noqa: E402
 from jspmhd.validation import l1_error_1d  # noqa: E402
 
 

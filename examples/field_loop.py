@@ -13,7 +13,7 @@ from _common import parser, paths  # noqa: E402
 
 from jspmhd.problems import field_loop  # noqa: E402
 from jspmhd.render import render_grid  # noqa: E402
-from jspmhd.simulate import run  # noqa: E402
+from jspmhd.simulation import run  # noqa: E402
 
 
 def main():

@@ -17,7 +17,7 @@ from _common import parser, paths  # noqa: E402
 
 import jspmhd  # noqa: E402
 from jspmhd.problems import linear_wave, linear_wave_period  # noqa: E402
-from jspmhd.simulate import run  # noqa: E402
+from jspmhd.simulation import run  # noqa: E402
 from jspmhd.validation import linear_wave_error  # noqa: E402
 
 

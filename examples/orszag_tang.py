@@ -12,7 +12,7 @@ from _common import parser, paths  # noqa: E402
 
 from jspmhd.plotting import plot_map  # noqa: E402
 from jspmhd.problems import orszag_tang  # noqa: E402
-from jspmhd.simulate import run  # noqa: E402
+from jspmhd.simulation import run  # noqa: E402
 from jspmhd.validation import energy_error  # noqa: E402
 
 

@@ -50,17 +50,6 @@ def _enable_compilation_cache() -> None:
 
 _enable_compilation_cache()
 
-from . import (  # noqa: E402
-    density,
-    dissipation,
-    eos,
-    equations,
-    kernels,
-    neighbours,
-    problems,
-    switches,
-    tensile,
-)
 from ._config import Config  # noqa: E402
 from ._diagnostics import diagnostics, diagnostics_from  # noqa: E402
 from ._state import Box, Particles, astype  # noqa: E402
@@ -69,9 +58,33 @@ from .equations import Derivatives, check_particles, derivatives, ensure_neighbo
 from .integrate import Leapfrog, PredictorCorrector  # noqa: E402
 from .kernels import CubicSpline, QuinticSpline, WendlandC4  # noqa: E402
 from .setup import lattice, make_particles  # noqa: E402
-from .simulate import SimulationResult, resume, run, simulate  # noqa: E402
+from .simulation import SimulationResult, resume, run, simulate  # noqa: E402
 
 __version__ = "0.1.0"
+
+# submodules, imported on first access (``jspmhd.lagrangian.accelerations`` after a bare
+# ``import jspmhd``), as numpy and scipy do
+_SUBMODULES = (
+    "cli", "density", "dissipation", "energy", "eos", "equations", "exact", "gradients",
+    "induction", "integrate", "io", "kernels", "lagrangian", "momentum", "neighbours",
+    "interop", "plotting", "problems", "render", "setup", "simulation", "switches", "tensile",
+    "tune",
+    "validation",
+)
+
+
+def __getattr__(name):
+    if name in _SUBMODULES:
+        import importlib
+
+        return importlib.import_module(f".{name}", __name__)
+    raise AttributeError(f"module 'jspmhd' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_SUBMODULES))
+
+
 __all__ = [
     "Box",
     "Config",
@@ -104,6 +117,7 @@ __all__ = [
     "resume",
     "run",
     "simulate",
+    "simulation",
     "kernels",
     "lattice",
     "make_particles",
@@ -111,5 +125,7 @@ __all__ = [
     "problems",
     "switches",
     "tensile",
+    "tune",
+    "validation",
     "__version__",
 ]

@@ -132,13 +132,17 @@ class Config(eqx.Module):
         return self.eos.gamma
 
     def ideal(self) -> Config:
-        """The same config with every dissipation term and the tensile correction off
-        (the conservative equations that the Lagrangian derives)."""
+        """The same config with every term outside the action off, i.e. the conservative
+        equations that the Lagrangian derives (`jspmhd.lagrangian`): artificial viscosity,
+        resistivity and conductivity (``Constant(0)`` switches), the tensile correction
+        (``tensile_eps = 0``) and the Borve source-term correction
+        (``borve_correction = False``). Everything else (kernel, EOS, hfact, box, time-step
+        factors, neighbour capacity) is kept."""
         from .switches import Constant
 
         return dataclasses.replace(
             self, viscosity=Constant(0.0), resistivity=Constant(0.0),
-            conductivity=Constant(0.0), tensile_eps=0.0,
+            conductivity=Constant(0.0), tensile_eps=0.0, borve_correction=False,
         )
 
     def validate(self) -> None:

@@ -5,7 +5,8 @@
                        [--set key=value ...] [--dtype float32|float64] [--no-plot]
     jspmhd run [PROBLEM] --restart FILE.h5 [--t-end T] [--out FILE.h5] [--no-plot]
     jspmhd info FILE.h5
-    jspmhd plot FILE.h5 [--snapshot K] [--field rho] [--out PNG]
+    jspmhd plot FILE.h5 [--snapshot K] [--field rho] [--out PNG] [--no-exact]
+    jspmhd plot FILE.h5 --diagnostics [--out PNG]
 
 Bad arguments print one line ``jspmhd: error: ...`` on stderr and exit with status 2.
 """
@@ -74,8 +75,20 @@ def _positive(name: str, value, *, allow_none=True):
     return value
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("jspmhd")
+    except PackageNotFoundError:  # a source tree on sys.path, not installed
+        from . import __version__
+
+        return __version__
+
+
 def _build_parser() -> _Parser:
     p = _Parser(prog="jspmhd", description="Differentiable SPMHD in JAX.")
+    p.add_argument("--version", action="version", version=f"jspmhd {_version()}")
     sub = p.add_subparsers(dest="command", metavar="{list,run,info,plot}")
 
     sub.add_parser("list", help="list the problems with their parameters")
@@ -107,6 +120,10 @@ def _build_parser() -> _Parser:
     pl.add_argument("--field", default=None, help="field to plot (default rho)")
     pl.add_argument("--out", default=None, help="PNG file (default FILE.png)")
     pl.add_argument("--nx", type=int, default=256, help="map resolution (2D)")
+    pl.add_argument("--diagnostics", action="store_true",
+                    help="plot the diagnostics time series (energies, div B) instead")
+    pl.add_argument("--no-exact", action="store_true",
+                    help="1D: do not overlay the exact Riemann solution")
     return p
 
 
@@ -165,7 +182,7 @@ def _cmd_run(args) -> int:
 
 def _run_command(args) -> int:
     from . import problems as _problems
-    from .simulate import resume, run
+    from .simulation import resume, run
 
     t_end = _positive("--t-end", args.t_end)
     output_every = _positive("--output-every", args.output_every)
@@ -234,6 +251,9 @@ def _run_command(args) -> int:
                 raise
             raise UsageError(f"--set: {exc}") from None
         metadata = {"problem_parameters": {**kwargs, **changes}, "dtype": args.dtype}
+        riemann = spec.riemann_problem(config, **kwargs)
+        if riemann is not None:  # plots overlay the exact solution
+            metadata["riemann"] = riemann
         log(f"{particles.n} particles, {config.ndim}D, t_end = {t_end:g}, snapshots every "
             f"{every:g}, writing {out}")
         run(particles, config, t_end, output_every=every, out=out, problem=spec.name,
@@ -294,7 +314,13 @@ def _cmd_plot(args) -> int:
         raise UsageError(f"--field: unknown {args.field!r}; allowed: {', '.join(FIELDS)}")
     if args.nx < 1:
         raise UsageError(f"--nx: must be a positive integer, got {args.nx}")
-    png = plot_snapshot(args.file, args.snapshot, args.field, args.out, nx=args.nx)
+    if args.diagnostics:
+        from .plotting import plot_diagnostics
+
+        png = plot_diagnostics(args.file, args.out)
+    else:
+        png = plot_snapshot(args.file, args.snapshot, args.field, args.out, nx=args.nx,
+                            exact=False if args.no_exact else None)
     print(f"wrote {png}")
     return 0
 

@@ -17,6 +17,7 @@ from jaxtyping import Array
 
 from . import _pairs as _blocks
 from . import neighbours as _nb
+from ._checks import OVERFLOW, checked, is_concrete
 from ._config import Config
 from ._pairs import Pairs, as_columns, dot, gather, gather_vector, safe_sqrt
 from ._state import Particles
@@ -310,10 +311,6 @@ def _derivatives(particles: Particles, config: Config) -> Derivatives:
 _derivatives_jit = eqx.filter_jit(_derivatives)
 
 
-def _is_concrete(tree) -> bool:
-    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(tree))
-
-
 def _internal_energy_on_host(particles: Particles) -> np.ndarray:
     """`internal_energy` at the cached density, in numpy (eager jax.numpy would compile each
     operation)."""
@@ -369,10 +366,12 @@ def derivatives(particles: Particles, config: Config) -> Derivatives:
             None and the call is eager, they are allocated here).
 
     Returns:
-        `Derivatives`. Eager calls raise RuntimeError on neighbour-list overflow; under an
-        outer ``jit`` check ``result.overflow`` (the run driver re-allocates).
+        `Derivatives`. A truncated neighbour list is an error: eager calls raise
+        RuntimeError; under an outer ``jit`` ``config.checks="raise"`` makes the compiled
+        program raise it (``eqx.error_if``) and ``"off"`` leaves ``result.overflow`` to the
+        caller. A smoothing length that does not converge is an error in the same way.
     """
-    concrete = _is_concrete((particles, config))
+    concrete = is_concrete((particles, config))
     if config.neighbours is None:
         if not concrete:
             raise ValueError("config.neighbours: no neighbour capacity set; size it on the host "
@@ -381,9 +380,4 @@ def derivatives(particles: Particles, config: Config) -> Derivatives:
     if concrete:
         check_particles(particles, config)
     result = _derivatives_jit(particles, config)
-    if concrete and bool(result.overflow):
-        raise RuntimeError(
-            "neighbours: the neighbour list overflowed (a capacity or the cell grid is too "
-            "small for these particles); re-size with jspmhd.neighbours.allocate"
-        )
-    return result
+    return checked(result, config, [(result.overflow, OVERFLOW)], where="derivatives")

@@ -26,11 +26,18 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
+from ._checks import OVERFLOW, checked
 from ._config import Config
 from ._pairs import as_columns, dot, gather_vector
 from ._state import Particles
-from .density import density_on_list
-from .equations import _derivatives, ensure_neighbours, internal_energy, solve_state_density
+from .density import density_on_list, unconverged
+from .equations import (
+    _UNCONVERGED,
+    _derivatives,
+    ensure_neighbours,
+    internal_energy,
+    solve_state_density,
+)
 from .neighbours import build
 
 __all__ = [
@@ -64,12 +71,20 @@ class Action(eqx.Module):
 
 
 def action(particles: Particles, config: Config) -> Action:
-    """Prepare the constrained action of a state (solves h and rho once). jit-able."""
+    """Prepare the constrained action of a state (solves h and rho once). jit-able.
+
+    A truncated neighbour list or an h solve that does not converge is an error
+    (``config.checks="raise"``, the default: the compiled program raises it); with
+    ``"off"`` the results are not checked."""
     nlist = build(config.neighbours, particles.x, particles.h, config.box)
     nlist, pairs, m_b, dens = solve_state_density(particles, config, nlist)
+    rho0 = checked(dens.rho, config, [
+        (nlist.overflow, OVERFLOW),
+        (unconverged(config, dens.info, nlist.overflow), _UNCONVERGED),
+    ], where="lagrangian")
     F = config.kernel.gradient(pairs.r, dens.h[:, None], particles.ndim)
     return Action(
-        particles=particles, config=config, idx=nlist.dense(), rho0=dens.rho, h0=dens.h,
+        particles=particles, config=config, idx=nlist.dense(), rho0=rho0, h0=dens.h,
         omega0=dens.omega, u0=internal_energy(particles, dens.rho),
         gradW0=F[None] * pairs.rhat, m_b=m_b,
     )

@@ -1,8 +1,10 @@
 """Figures of particle states (matplotlib, imported lazily with the Agg backend).
 
 `plot_map` draws a rendered 2D field (`jspmhd.render.render_grid`), `plot_profiles` 1D
-fields against x (particles as points, optionally with an exact solution as lines), and
-`plot_snapshot` picks the right one for a snapshot of a run file.
+fields against x (particles as points, optionally with an exact solution as lines),
+`plot_snapshot` picks the right one for a snapshot of a run file (overlaying the exact
+Riemann solution of a 1D shock tube, `exact_profiles`), and `plot_diagnostics` draws the
+run's time series (energies, div B error).
 """
 
 from __future__ import annotations
@@ -12,7 +14,8 @@ import numpy as np
 from ._state import Box
 from .render import field_values, render_grid
 
-__all__ = ["plot_map", "plot_profiles", "plot_snapshot", "PROFILE_FIELDS"]
+__all__ = ["exact_profiles", "plot_diagnostics", "plot_map", "plot_profiles", "plot_snapshot",
+           "PROFILE_FIELDS"]
 
 #: fields drawn by `plot_snapshot` for 1D runs
 PROFILE_FIELDS = ("rho", "P", "vx", "vy", "By", "u")
@@ -120,8 +123,80 @@ def plot_profiles(x, fields: dict, *, exact: dict | None = None, fixed=None,
     return fig
 
 
+def exact_profiles(riemann: dict, x, t: float, names=PROFILE_FIELDS, n: int = 2000) -> dict:
+    """The exact solution (`jspmhd.exact.mhd_riemann`) of a stored Riemann problem, sampled on
+    ``n`` points spanning ``x``, as ``plot_profiles``'s ``exact`` argument.
+
+    Args:
+        riemann: dict with ``left``, ``right`` (rho, P, vx, vy, vz, Bx, By, Bz), ``gamma``,
+            ``x0`` (the run file's ``riemann`` attribute, see `jspmhd.problems.ProblemSpec`).
+        x: the particle positions (their range is sampled).
+        t: the time.
+        names: fields wanted (those of `PROFILE_FIELDS` the solution has: u from P/rho).
+
+    Returns: dict name -> (x_exact (n,), values (n,)); empty if the solver does not cover
+    the case (e.g. non-coplanar states).
+    """
+    from .exact import mhd_riemann
+
+    x = np.asarray(x, dtype=float).reshape(-1)
+    xe = np.linspace(x.min(), x.max(), n)
+    gamma = float(riemann["gamma"])
+    try:
+        sol = mhd_riemann(riemann["left"], riemann["right"], gamma, xe, float(t),
+                          x0=float(riemann.get("x0", 0.0)))
+    except (ValueError, NotImplementedError):
+        return {}
+    sol["u"] = sol["P"] / ((gamma - 1.0) * sol["rho"])
+    return {name: (xe, sol[name]) for name in names if name in sol}
+
+
+def plot_diagnostics(path, out=None):
+    """The diagnostics time series of a run file: the energies (kinetic, thermal, magnetic,
+    total), the relative change of the total energy, and the div B error (mean and max of
+    h |div B| / |B|).
+
+    Args:
+        path: the run file (or the journal of an unfinished run).
+        out: PNG path (default: the file name with ``_diagnostics.png``).
+
+    Returns: the path of the PNG written.
+    """
+    from . import io as _io
+
+    plt = _pyplot()
+    data = _io.read(path, snapshots=False)
+    d = data.diagnostics
+    if "time" not in d or not len(d["time"]):
+        raise ValueError(f"{path}: the run has no diagnostics rows to plot")
+    out = str(out) if out is not None else str(path).rsplit(".", 1)[0] + "_diagnostics.png"
+    t = d["time"]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for key in ("kinetic_energy", "thermal_energy", "magnetic_energy", "total_energy"):
+        if key in d:
+            axes[0].plot(t, d[key], label=key.replace("_energy", ""))
+    axes[0].set_ylabel("energy")
+    axes[0].legend(fontsize=7)
+    if "total_energy" in d and d["total_energy"][0] != 0:
+        e = d["total_energy"]
+        axes[1].plot(t, (e - e[0]) / abs(e[0]), color="k")
+    axes[1].set_ylabel("(E - E0) / |E0|")
+    for key in ("divB_mean", "divB_max"):
+        if key in d:
+            axes[2].semilogy(t, np.maximum(d[key], 1e-300), label=key)
+    axes[2].set_ylabel("h |div B| / |B|")
+    axes[2].legend(fontsize=7)
+    for ax in axes:
+        ax.set_xlabel("t")
+    fig.suptitle(f"{data.attrs.get('problem') or 'run'}: diagnostics")
+    fig.tight_layout()
+    fig.savefig(out, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return out
+
+
 def plot_snapshot(path, snapshot: int = -1, field: str | None = None, out=None, *,
-                  nx: int = 256, exact: dict | None = None):
+                  nx: int = 256, exact: dict | bool | None = None):
     """Plot snapshot ``snapshot`` of a run file: a density (or ``field``) map in 2D, profiles
     of rho, P, vx, vy, By, u (or ``field`` only) in 1D.
 
@@ -131,7 +206,9 @@ def plot_snapshot(path, snapshot: int = -1, field: str | None = None, out=None, 
         field: field name (`jspmhd.render.FIELDS`); default rho (2D) / the standard set (1D).
         out: PNG path (default: the file name with ``.png``).
         nx: map resolution (2D).
-        exact: 1D only, exact-solution curves as in `plot_profiles`.
+        exact: 1D only, exact-solution curves as in `plot_profiles`; None (default): the
+            exact Riemann solution when the file records its problem (shock tubes run from
+            the CLI) and `jspmhd.exact` covers it; False: none.
 
     Returns: the path of the PNG written.
     """
@@ -146,6 +223,10 @@ def plot_snapshot(path, snapshot: int = -1, field: str | None = None, out=None, 
     if ndim == 1:
         names = (field,) if field else PROFILE_FIELDS
         fields = {name: np.asarray(field_values(s, name)) for name in names}
+        if exact is None and isinstance(data.attrs.get("riemann"), dict):
+            exact = exact_profiles(data.attrs["riemann"], np.asarray(s["x"])[:, 0],
+                                   s["time"], names)
+        exact = exact or None
         plot_profiles(np.asarray(s["x"])[:, 0], fields, exact=exact, fixed=s.get("fixed"),
                       title=title, out=out)
     elif ndim == 2:

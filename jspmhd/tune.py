@@ -40,7 +40,7 @@ in ``jax.checkpoint``, so the backward pass stores one state (particles + carrie
 step and recomputes each step's evaluation: memory grows linearly with the step count, about
 26 floats per particle per step (0.85 MB per step at 64 x 64). The first "step" has dt = 0 and
 computes the initial rates, so the graph holds ONE right-hand side; this is why `evolve` is
-used here rather than `jspmhd.simulate.simulate`, whose separate initial evaluation and
+used here rather than `jspmhd.simulation.simulate`, whose separate initial evaluation and
 per-step diagnostics make its forward compile ~2.5x and its gradient compile ~1.2x longer.
 Both give the same states (``tests/test_tune.py::test_evolve_matches_simulate``).
 

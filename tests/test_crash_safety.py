@@ -23,11 +23,11 @@ from test_io import EVERY, T_END, wave1d
 
 from jspmhd import io
 from jspmhd.cli import main
-from jspmhd.simulate import resume, run
+from jspmhd.simulation import resume, run
 
 # a small Brio-Wu run with many snapshots: most of its wall time is spent between writes,
 # but a kill lands inside a write often enough (100 parts and a consolidation)
-RUN = ["run", "brio-wu", "--resolution", "250", "--t-end", "0.04", "--output-every", "0.0005",
+RUN = ["run", "brio-wu", "--resolution", "250", "--t-end", "0.06", "--output-every", "0.0005",
        "--no-plot"]
 _FIELDS = ("x", "v", "Brho", "energy", "h", "rho", "alpha", "alpha_B", "alpha_u")
 
@@ -42,10 +42,18 @@ def _cli(args, stderr, timeout=600):
 def uninterrupted(tmp_path_factory):
     """The reference run (a fresh process, as the killed ones) and its wall time."""
     path = tmp_path_factory.mktemp("crash") / "ref.h5"
+    log = path.with_suffix(".log")
     start = time.perf_counter()
-    with open(path.with_suffix(".log"), "w") as log:
-        assert _cli([*RUN, "--out", str(path)], log).wait(timeout=600) == 0
-    return path, time.perf_counter() - start
+    first = None
+    with open(log, "w") as err:
+        proc = _cli([*RUN, "--out", str(path)], err)
+        while proc.poll() is None:  # when the first progress line appears
+            if first is None and "snapshot 1:" in log.read_text():
+                first = time.perf_counter() - start
+            time.sleep(0.02)
+    assert proc.returncode == 0
+    wall = time.perf_counter() - start
+    return path, wall, first if first is not None else 0.5 * wall
 
 
 def _printed(log: Path) -> int:
@@ -56,6 +64,7 @@ def _printed(log: Path) -> int:
 
 def _kill_and_check(path: Path, delay: float, reference: Path, restart: bool) -> str:
     log = path.with_suffix(".log")
+    killed = False
     with open(log, "w") as err:
         proc = _cli([*RUN, "--out", str(path)], err)
         try:
@@ -63,6 +72,7 @@ def _kill_and_check(path: Path, delay: float, reference: Path, restart: bool) ->
         except subprocess.TimeoutExpired:
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait()
+            killed = True
     printed = _printed(log)
     if not (path.exists() or io.journal_path(path).exists()):
         assert printed < 0, f"snapshot {printed} was printed, but nothing is on disk"
@@ -79,8 +89,9 @@ def _kill_and_check(path: Path, delay: float, reference: Path, restart: bool) ->
         return "no snapshot yet"
     assert data.diagnostics["step"][-1] == data.snapshots[-1]["step"]
     if restart:
-        with open(path.with_suffix(".restart.log"), "w") as err:
-            assert _cli(["run", "--restart", str(path), "--no-plot"], err).wait(600) == 0
+        if data.unfinished:
+            with open(path.with_suffix(".restart.log"), "w") as err:
+                assert _cli(["run", "--restart", str(path), "--no-plot"], err).wait(600) == 0
         assert not io.journal_path(path).exists()
         done, ref = io.read(path), io.read(reference)
         np.testing.assert_array_equal(done.times, ref.times)
@@ -88,23 +99,34 @@ def _kill_and_check(path: Path, delay: float, reference: Path, restart: bool) ->
             np.testing.assert_array_equal(done.snapshots[-1][name], ref.snapshots[-1][name])
         np.testing.assert_array_equal(done.diagnostics["total_energy"],
                                       ref.diagnostics["total_energy"])
-    return f"{len(data.snapshots)} snapshots{' (unfinished)' if data.unfinished else ''}"
+    return (f"{'killed' if killed else 'finished'}: {len(data.snapshots)} snapshots"
+            f"{' (unfinished)' if data.unfinished else ''}, {printed + 1} printed")
 
 
 def _kills(tmp_path, uninterrupted, n_kills, n_restarts, seed):
-    reference, wall = uninterrupted
+    reference, wall, first = uninterrupted
     rng = np.random.default_rng(seed)
-    delays = np.sort(rng.uniform(0.3, 1.05 * wall, n_kills))
-    restart_at = set(rng.choice(n_kills, size=min(n_restarts, n_kills), replace=False))
+    # one moment in the start-up, the others spread over the stepping and writing (and the
+    # end: the file written from the journal), each jittered
+    rest = n_kills - 1
+    slots = (np.arange(rest) + rng.uniform(0.0, 1.0, rest)) / rest
+    delays = np.concatenate([[rng.uniform(0.3, first)],
+                             first + slots * (1.02 * wall - first)])
+    restart_at = set(1 + rng.choice(n_kills - 1, size=min(n_restarts, n_kills - 1),
+                                    replace=False))
     outcomes = [_kill_and_check(tmp_path / f"k{i}.h5", float(d), reference, i in restart_at)
                 for i, d in enumerate(delays)]
-    print(f"kills after {np.round(delays, 2).tolist()} s (run {wall:.1f} s): {outcomes}")
-    # the moments span the run: some kills land after snapshots were written
-    assert any("snapshots" in o for o in outcomes), outcomes
+    print(f"kills after {np.round(delays, 2).tolist()} s (run {wall:.1f} s, first snapshot "
+          f"line at {first:.1f} s): {outcomes}")
+    # the moments span the run: some kills land after snapshots were written, and their
+    # progress lines had reached the log file before the kill (flushed as printed)
+    printed = [int(o.split(", ")[-1].split()[0]) for o in outcomes
+               if o.startswith("killed") and "printed" in o]
+    assert printed and max(printed) >= 2, outcomes
 
 
 def test_killed_runs_stay_readable_and_resume_bitwise(tmp_path, uninterrupted):
-    _kills(tmp_path, uninterrupted, n_kills=4, n_restarts=2, seed=1)
+    _kills(tmp_path, uninterrupted, n_kills=5, n_restarts=2, seed=1)
 
 
 @pytest.mark.slow

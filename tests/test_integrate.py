@@ -11,7 +11,7 @@ import pytest
 import jspmhd
 from jspmhd import _diffrax
 from jspmhd.integrate import Leapfrog, PredictorCorrector
-from jspmhd.simulate import simulate
+from jspmhd.simulation import simulate
 
 T_WAVE = 0.1
 

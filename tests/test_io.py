@@ -13,7 +13,7 @@ import pytest
 import jspmhd
 from jspmhd import io
 from jspmhd import neighbours as nb
-from jspmhd.simulate import output_grid, resume, run
+from jspmhd.simulation import output_grid, resume, run
 
 T_END, EVERY = 0.03, 0.01
 

@@ -36,3 +36,13 @@ def test_orszag_tang_notebook():
     assert result["energy_error"] < 1e-2
     assert 0.03 < result["rho_min"] < 0.2
     assert 0.25 < result["rho_max"] < 0.7  # 32^2: 0.34 (128^2 grid solution: 0.4956)
+
+
+def test_sarracen_notebook():
+    import pytest
+
+    pytest.importorskip("sarracen")
+    result = _execute("sarracen")
+    assert result["render_difference"] < 1e-6
+    assert result["same_fields"]
+    assert result["rho_difference"] < 1e-6

@@ -21,7 +21,7 @@ from jspmhd.problems import (
     shock_tube,
 )
 from jspmhd.problems.shock_tube import lattice_density_factor, parse_state
-from jspmhd.simulate import simulate
+from jspmhd.simulation import simulate
 
 # small sizes shared by several tests (one compilation per particle count)
 BW_RES = 200.0
@@ -226,6 +226,7 @@ def test_shock_tube_inflow_keeps_a_uniform_stream_uniform():
     assert np.sum(inside) > 80
     np.testing.assert_allclose(np.asarray(q.rho)[inside], 1.0, atol=2e-3)
     np.testing.assert_allclose(np.asarray(q.v)[inside, 0], 1.0, atol=2e-3)
-    # without drifting the fixed particles the inflow end starves
-    still = simulate(p, cfg.replace(drift_fixed=False), 0.2).particles
+    # without drifting the fixed particles the inflow end starves (h runs away there and
+    # the neighbour list overflows: checks="off" returns that state instead of re-running)
+    still = simulate(p, cfg.replace(drift_fixed=False, checks="off"), 0.2).particles
     assert float(np.min(np.asarray(still.rho)[inside])) < 0.9

@@ -13,7 +13,7 @@ from conftest import energy_residual, random_state
 
 import jspmhd
 from jspmhd.integrate import drift
-from jspmhd.simulate import simulate
+from jspmhd.simulation import simulate
 
 TOL = 1e-12
 

@@ -5,7 +5,7 @@ One tiny problem (2D uniform-field clumping, 8 x 8 particles, 12 steps) is share
 default tests that run simulations; its gradient is compiled once (with
 `tune.FAST_COMPILE`) and reused by the finite differences, the loop of the landscape test and
 the fit. The Brio-Wu and linear-wave measures are checked on constructed states; gradients
-through Brio-Wu and the agreement of `tune.evolve` with `jspmhd.simulate.simulate` are
+through Brio-Wu and the agreement of `tune.evolve` with `jspmhd.simulation.simulate` are
 ``slow`` tests.
 """
 
@@ -165,7 +165,7 @@ def test_brio_wu_gradient_matches_central_differences(brio_wu):
 
 @pytest.mark.slow
 def test_evolve_matches_simulate(brio_wu):
-    from jspmhd.simulate import simulate
+    from jspmhd.simulation import simulate
 
     final, info = tune.final_state(brio_wu, SEED)
     config = tune.apply_params(brio_wu.config, SEED)

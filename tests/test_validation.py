@@ -117,7 +117,7 @@ def test_linear_wave_error_and_energy_error():
 
 
 def _run(particles, config, t_end):
-    from jspmhd.simulate import simulate
+    from jspmhd.simulation import simulate
 
     result = simulate(particles, config, t_end, max_steps_per_output=5000)
     assert not bool(result.overflow) and bool(result.complete)

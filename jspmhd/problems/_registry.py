@@ -36,6 +36,10 @@ class ProblemSpec:
         description: one line.
         t_end: default end time.
         ndim: number of dimensions (None if it is a parameter).
+        riemann: for 1D Riemann problems, ``riemann(config, **parameters) -> dict`` with
+            ``left``, ``right`` (lists rho, P, vx, vy, vz, Bx, By, Bz), ``gamma`` and ``x0``
+            (stored in the run file, so that plots overlay `jspmhd.exact.mhd_riemann`), or
+            None.
     """
 
     name: str
@@ -43,6 +47,16 @@ class ProblemSpec:
     description: str
     t_end: float
     ndim: int | None = None
+    riemann: Callable | None = None
+
+    def riemann_problem(self, config, **parameters) -> dict | None:
+        """The Riemann problem of a run of this problem set up with ``parameters`` (the
+        defaults for the others) and ``config`` (its EOS gives gamma), or None."""
+        if self.riemann is None:
+            return None
+        merged = {**self.parameters, **parameters}
+        merged.pop("config", None)
+        return self.riemann(config, **merged)
 
     @property
     def parameters(self) -> dict[str, object]:
@@ -58,11 +72,12 @@ class ProblemSpec:
 PROBLEMS: dict[str, ProblemSpec] = {}
 
 
-def register_problem(name: str, *, description: str, t_end: float, ndim: int | None = None):
-    """Decorator registering ``setup`` as problem ``name``."""
+def register_problem(name: str, *, description: str, t_end: float, ndim: int | None = None,
+                     riemann: Callable | None = None):
+    """Decorator registering ``setup`` as problem ``name`` (see `ProblemSpec`)."""
 
     def deco(setup):
-        PROBLEMS[name] = ProblemSpec(name, setup, description, t_end, ndim)
+        PROBLEMS[name] = ProblemSpec(name, setup, description, t_end, ndim, riemann)
         return setup
 
     return deco

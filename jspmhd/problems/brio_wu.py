@@ -10,7 +10,7 @@ from .._config import Config
 from .._state import Box
 from ..switches import Constant, MorrisMonaghan
 from ._registry import register_problem
-from .shock_tube import shock_tube
+from .shock_tube import riemann_of, shock_tube
 
 __all__ = ["brio_wu", "BRIO_WU_LEFT", "BRIO_WU_RIGHT", "BRIO_WU_GAMMA", "BRIO_WU_RESOLUTION"]
 
@@ -27,6 +27,7 @@ BRIO_WU_RESOLUTION = 1.0 / 0.0007
     description="Brio & Wu (1988) MHD shock tube, gamma = 2, Bx = 0.75 (paper Fig. 1)",
     t_end=0.1,
     ndim=1,
+    riemann=lambda config, **_: riemann_of(config, left=BRIO_WU_LEFT, right=BRIO_WU_RIGHT),
 )
 def brio_wu(
     resolution: float = BRIO_WU_RESOLUTION,

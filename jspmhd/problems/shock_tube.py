@@ -139,11 +139,24 @@ def _positions(rhoL, rhoR, m, x0, width, n_left, n_right):
     return out[0], out[1]
 
 
+def riemann_of(config, *, left, right, x0=0.0, **_ignored) -> dict | None:
+    """The Riemann problem a 1D shock tube sets up (for `ProblemSpec.riemann`): states as
+    8-lists, gamma of the config's EOS; None if the EOS is not an ideal gas."""
+    gamma = getattr(config.eos, "gamma", None)
+    if gamma is None:
+        return None
+    keys = ("rho", "P", "vx", "vy", "vz", "Bx", "By", "Bz")
+    L, R = parse_state(left, "left"), parse_state(right, "right")
+    return {"left": [float(L[k]) for k in keys], "right": [float(R[k]) for k in keys],
+            "gamma": float(gamma), "x0": float(x0)}
+
+
 @register_problem(
     "shock-tube",
     description="1D MHD Riemann problem with fixed boundary particles (default: Sod, B = 0)",
     t_end=0.2,
     ndim=1,
+    riemann=lambda config, **p: riemann_of(config, **p),
 )
 def shock_tube(
     left=(1.0, 1.0),

@@ -1,0 +1,921 @@
+"""Running simulations.
+
+`simulate` is the pure core (jit-able, reverse-mode differentiable, no IO, no host syncs);
+`run` is the host driver around the same stepping code, chunk by chunk, with HDF5 output,
+progress, neighbour-list re-allocation and restart (`resume`).
+
+The stepping loop is a ``lax.scan`` of ``lax.scan``s: the outer scan runs over the output
+intervals, the inner over the steps of one interval. Each step costs one right-hand-side
+evaluation (the integrator carries the rates of the previous one, see
+`jspmhd.integrate`). Two time-step modes:
+
+* adaptive (``n_steps=None``, the default): dt = `Derivatives.dt` (min of the Courant and
+  force conditions, C_cour = ``config.courant``, C_force = ``config.force_factor``) of the
+  carried rates; the last step of an interval is shortened so that the output time is hit
+  exactly. The inner scan has a fixed length ``max_steps_per_output``; once the interval's end
+  is reached the remaining iterations are skipped by ``lax.cond`` (they cost nothing but keep
+  the shapes fixed). `SimulationResult.complete` is False if some interval needed more steps.
+  This mode is differentiable too (there is no ``while_loop``), the dt chosen by the state
+  included, but memory in reverse mode grows with ``max_steps_per_output``.
+* fixed (``n_steps`` given, for gradient work): every output interval is split into exactly
+  ``n_steps`` equal steps, dt = (t_k - t_(k-1)) / n_steps; the time step is NOT adapted (the
+  stable step of each evaluation is still reported as ``dt_max`` in the diagnostics, check
+  ``dt <= dt_max``). With ``output_times=None`` that is dt = (t_end - t_start) / n_steps.
+
+Every step is wrapped in ``jax.checkpoint``: reverse mode stores one state per step and
+recomputes the evaluation in the backward pass.
+
+Differentiate with respect to a state with ``eqx.filter_grad`` (`Particles` holds the bool
+``fixed`` mask) or with respect to float leaves of the config, e.g.
+``jax.grad(lambda eps: loss(simulate(p, config.replace(tensile_eps=eps), T, n_steps=k)))``.
+
+Neighbour lists have static capacities (``config.neighbours``). A step whose list overflowed
+is invalid; `simulate` reports it in ``overflow`` (OR over every evaluation). In `run` a chunk
+stops before the first step whose list overflowed (that step is not taken); the driver then
+re-allocates bigger buffers (one recompile) and goes on from the last valid state, so a run
+never continues on a truncated list and never redoes a valid step.
+
+`run` uses the adaptive inner scan as its (non-differentiated) fast path too, compiled once
+per configuration as chunks of ``steps_per_chunk`` steps toward the next output time: the
+skipped iterations cost nothing, so a ``while_loop`` would gain nothing. The chunk boundaries
+are the output times and every step depends only on the carried state (particles, rates,
+t, step), all of which the HDF5 snapshots store, so `resume` reproduces an uninterrupted run
+bitwise on the same machine and dtype.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time as _time
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array
+
+from . import neighbours as _nb
+from ._checks import OVERFLOW, checked, is_concrete
+from ._config import Config
+from ._diagnostics import diagnostics_from
+from ._state import Particles, astype
+from .density import unconverged as _unconverged
+from .equations import _UNCONVERGED, check_particles, ensure_neighbours
+from .integrate import AbstractIntegrator, Rates, get_integrator
+
+__all__ = ["SimulationResult", "simulate", "run", "resume", "output_grid"]
+
+
+class _Carry(eqx.Module):
+    """Loop state: particles, carried rates, time, step counter, per-particle div B of the last
+    evaluation, neighbour-overflow flag and list statistics (the maxima of the ``max_*``
+    fields of `jspmhd.neighbours.NeighbourList`, since the last reset), the flag of an h solve
+    that did not converge (on a valid list) since the last reset, and the diagnostics row of
+    the current state."""
+
+    particles: Particles
+    rates: Rates
+    t: Array
+    step: Array
+    div_B: Array
+    overflow: Array
+    nb_stats: dict
+    row: dict
+    unconverged: Array
+
+
+class SimulationResult(eqx.Module):
+    """What `simulate` returns.
+
+    Attributes:
+        particles: the final state (cache h, rho, pressure consistent with it).
+        rates: the carried `jspmhd.integrate.Rates` at the final state.
+        t: final time (scalar).
+        steps: number of steps taken (int32 scalar).
+        overflow: bool scalar; True if any neighbour list overflowed (the run is invalid).
+        complete: bool scalar; False if an output interval was not finished within
+            ``max_steps_per_output`` steps (adaptive mode only).
+        unconverged: bool scalar; True if an h solve did not converge on a valid list.
+        neighbour_stats: the largest list statistics seen (``max_count``,
+            ``max_occupancy``, ... of `jspmhd.neighbours.NeighbourList`), for re-sizing.
+        times: the output times (n_out,).
+        snapshots: the states at ``times``, every leaf stacked on a leading axis (n_out, ...);
+            None if ``output_times`` was not given.
+        diagnostics: time series, a dict of arrays with a leading axis of length
+            1 + n_out * steps_per_interval (row 0: the initial state; then one row per step
+            slot): ``time``, ``step``, ``dt`` (step taken), ``dt_max`` (stable step of that
+            evaluation), every key of `jspmhd.diagnostics_from` (energies, momentum (.., 3),
+            divB_mean, divB_max, ...), and ``valid`` (bool): False for skipped slots of the
+            adaptive mode (filter with it).
+    """
+
+    particles: Particles
+    rates: Rates
+    t: Array
+    steps: Array
+    overflow: Array
+    complete: Array
+    times: Array
+    snapshots: Particles | None
+    diagnostics: dict
+    unconverged: Array
+    neighbour_stats: dict
+
+
+# ---------------------------------------------------------------------------------------
+# the stepping core (pure)
+
+
+def _row(particles, config, deriv, t, step, dt) -> dict:
+    row = dict(diagnostics_from(particles, config, deriv))
+    dtype = particles.x.dtype
+    row["time"] = jnp.asarray(t, dtype)
+    row["step"] = jnp.asarray(step, jnp.int32)
+    row["dt"] = jnp.asarray(dt, dtype)
+    row["dt_max"] = jnp.asarray(deriv.dt, dtype)
+    return row
+
+
+def _initial_carry(integrator, particles, config, t0, step0) -> _Carry:
+    particles, rates, deriv = integrator.init(particles, config)
+    return _make_carry(particles, rates, deriv, config, t0, step0, 0.0)
+
+
+def _nb_stats(nlist) -> dict:
+    """The ``max_*`` statistics of a neighbour list (max_count, max_occupancy, max_radius,
+    ...), as arrays."""
+    return {f.name: jnp.asarray(getattr(nlist, f.name)) for f in dataclasses.fields(nlist)
+            if f.name.startswith("max_")}
+
+
+def _make_carry(particles, rates, deriv, config, t, step, dt, previous=None) -> _Carry:
+    dtype = particles.x.dtype
+    overflow = jnp.asarray(deriv.overflow, bool)
+    stats = _nb_stats(deriv.neighbours)
+    unconverged = _unconverged(config, deriv.density_info, overflow)
+    if previous is not None:
+        overflow = overflow | previous.overflow
+        stats = {k: jnp.maximum(v, previous.nb_stats[k]) for k, v in stats.items()}
+        unconverged = unconverged | previous.unconverged
+    return _Carry(
+        particles=particles, rates=rates, t=jnp.asarray(t, dtype),
+        step=jnp.asarray(step, jnp.int32), div_B=deriv.gradients.div_B, overflow=overflow,
+        nb_stats=stats, row=_row(particles, config, deriv, t, step, dt),
+        unconverged=unconverged,
+    )
+
+
+def _take_step(integrator, config, carry: _Carry, dt, t) -> _Carry:
+    particles, rates, deriv = integrator.step(carry.particles, carry.rates, dt, config)
+    return _make_carry(particles, rates, deriv, config, t, carry.step + 1, dt, previous=carry)
+
+
+def _advance_adaptive(integrator, config, carry: _Carry, t1, length: int,
+                      stop_on_overflow: bool = False):
+    """Up to ``length`` adaptive steps toward ``t1``; slots after reaching it are skipped.
+
+    With ``stop_on_overflow`` a step whose neighbour list overflowed is not taken: the carry
+    stays at the last valid state, with ``overflow`` set and the list statistics of the
+    failed evaluation (for re-allocation), and the remaining slots are skipped, so that the
+    host can grow the buffers and go on from there without redoing any valid step.
+
+    Returns: (carry, (rows stacked (length, ...), valid (length,) bool)).
+    """
+    t1 = jnp.asarray(t1, carry.t.dtype)
+
+    @jax.checkpoint
+    def do(c, config):
+        remaining = t1 - c.t
+        last = c.rates.dt >= remaining
+        dt = jnp.where(last, remaining, c.rates.dt)
+        t = jnp.where(last, t1, c.t + dt)
+        return _take_step(integrator, config, c, dt, t)
+
+    def skip(c, config):
+        return c
+
+    def body(c, _):
+        active = c.t < t1
+        if stop_on_overflow:
+            active = active & ~c.overflow
+        new = jax.lax.cond(active, do, skip, c, config)
+        if stop_on_overflow:
+            failed = active & new.overflow
+            kept = dataclasses.replace(c, overflow=new.overflow, nb_stats=new.nb_stats)
+            new = jax.tree.map(lambda a, b: jnp.where(failed, a, b), kept, new)
+            active = active & ~failed
+        return new, (new.row, active)
+
+    return jax.lax.scan(body, carry, None, length=length)
+
+
+def _advance_fixed(integrator, config, carry: _Carry, t1, n_steps: int):
+    """Exactly ``n_steps`` equal steps from ``carry.t`` to ``t1``.
+
+    Returns: (carry, (rows stacked (n_steps, ...), valid (n_steps,) all True)).
+    """
+    t0 = carry.t
+    t1 = jnp.asarray(t1, t0.dtype)
+    dt = (t1 - t0) / n_steps
+
+    @jax.checkpoint
+    def do(c, i, config):
+        t = jnp.where(i == n_steps - 1, t1, t0 + (i + 1) * dt)
+        return _take_step(integrator, config, c, dt, t)
+
+    def body(c, i):
+        new = do(c, i, config)
+        return new, (new.row, jnp.asarray(True))
+
+    return jax.lax.scan(body, carry, jnp.arange(n_steps))
+
+
+def _reset(carry: _Carry) -> _Carry:
+    """Overflow flag and list statistics cleared (start of a chunk)."""
+    return dataclasses.replace(
+        carry, overflow=jnp.zeros((), bool),
+        nb_stats=jax.tree.map(jnp.zeros_like, carry.nb_stats),
+        unconverged=jnp.zeros((), bool),
+    )
+
+
+@eqx.filter_jit
+def _simulate_jit(integrator, particles, config, t0, times, n_steps, max_steps, snapshots,
+                  stop_on_overflow=False):
+    carry = _initial_carry(integrator, particles, config, t0, 0)
+    row0 = carry.row
+
+    def interval(c, t1):
+        if n_steps is None:
+            c, (rows, valid) = _advance_adaptive(integrator, config, c, t1, max_steps,
+                                                 stop_on_overflow=stop_on_overflow)
+        else:
+            c, (rows, valid) = _advance_fixed(integrator, config, c, t1, n_steps)
+        out = (c.particles if snapshots else None, c.t, rows, valid)
+        return c, out
+
+    carry, (snaps, reached, rows, valid) = jax.lax.scan(interval, carry, times)
+
+    def flat(first, stacked):
+        stacked = stacked.reshape((-1,) + stacked.shape[2:])
+        return jnp.concatenate([first[None], stacked.astype(first.dtype)])
+
+    diag = {k: flat(row0[k], rows[k]) for k in row0}
+    diag["valid"] = flat(jnp.asarray(True), valid)
+    return SimulationResult(
+        particles=carry.particles, rates=carry.rates, t=carry.t, steps=carry.step,
+        overflow=carry.overflow, complete=jnp.all(reached == times), times=times,
+        snapshots=snaps, diagnostics=diag, unconverged=carry.unconverged,
+        neighbour_stats=carry.nb_stats,
+    )
+
+
+def _prepare(particles: Particles, config: Config) -> Config:
+    concrete = is_concrete((particles, config))
+    if config.neighbours is None:
+        if not concrete:
+            raise ValueError("config.neighbours: no neighbour capacity set; size it on the "
+                             "host with jspmhd.ensure_neighbours(particles, config)")
+        config = ensure_neighbours(particles, config)
+    if particles.energy_variable != config.energy_variable:
+        raise ValueError(
+            f"energy_variable: the particles hold {particles.energy_variable!r} energy but "
+            f"config.energy_variable is {config.energy_variable!r}"
+        )
+    return config
+
+
+def simulate(
+    particles: Particles,
+    config: Config,
+    t_end,
+    *,
+    n_steps: int | None = None,
+    output_times=None,
+    max_steps_per_output: int = 1000,
+    integrator: AbstractIntegrator | str | None = None,
+    t_start=0.0,
+) -> SimulationResult:
+    """Evolve ``particles`` from ``t_start`` to ``t_end`` (pure: jit-able, differentiable).
+
+    Never a wrong state in silence:
+
+    * called eagerly (outside a trace), it either returns a complete run on a valid
+      neighbour list or raises one RuntimeError that says what happened: when a list
+      overflows it grows the buffers and runs again (as `run` re-allocates), when an
+      output interval needs more than ``max_steps_per_output`` adaptive steps it runs again
+      with a longer scan, each time with a warning; an h solve that does not converge raises;
+    * under ``jit`` (no host syncs), ``config.checks="raise"`` (the default) makes the
+      compiled program raise on a truncated list or an unfinished interval
+      (``eqx.error_if``), and ``checks="off"`` leaves ``result.overflow`` and
+      ``result.complete`` to the caller (tuning loops, vmapped scans).
+
+    Reverse-mode differentiable with respect to every float leaf of ``particles`` and
+    ``config`` (e.g. ``config.tensile_eps``); use ``n_steps`` for gradient work (fixed
+    equal steps, see the module doc). `run` adds IO, progress and restarts.
+
+    Args:
+        particles: initial `Particles` (N particles).
+        config: the `Config`; ``config.neighbours`` must be set (it is allocated here only for
+            concrete, eager calls).
+        t_end: end time (scalar).
+        n_steps: if given, the number of equal steps per output interval (the time step is
+            then not adapted); otherwise adaptive steps.
+        output_times: increasing times in (t_start, t_end], shape (n_out,), at which the
+            states are returned (hit exactly); the last one must be t_end (checked when
+            concrete). Default: t_end only (no snapshots returned).
+        max_steps_per_output: adaptive mode: length of the inner scan, the most steps one
+            output interval may take (static; reverse-mode memory grows with it).
+        integrator: `jspmhd.integrate.Leapfrog` (default), ``PredictorCorrector`` or a name.
+        t_start: initial time.
+
+    Returns:
+        `SimulationResult` (final particles, rates, t, steps, overflow, complete, times,
+        snapshots (n_out, ...) or None, diagnostics time series).
+    """
+    integrator = get_integrator(integrator)
+    config = _prepare(particles, config)
+    dtype = particles.x.dtype
+    if output_times is None:
+        times = jnp.reshape(jnp.asarray(t_end, dtype), (1,))
+        snapshots = False
+    else:
+        times = jnp.atleast_1d(jnp.asarray(output_times, dtype))
+        if times.ndim != 1:
+            raise ValueError(f"output_times: must be 1D, got shape {times.shape}")
+        if not isinstance(times, jax.core.Tracer) and not isinstance(t_end, jax.core.Tracer):
+            last = np.asarray(times)[-1]
+            if last != np.asarray(t_end, dtype):
+                raise ValueError(f"output_times: the last output time ({last}) must be "
+                                 f"t_end ({t_end})")
+            if np.any(np.diff(np.asarray(times)) <= 0):
+                raise ValueError("output_times: must be strictly increasing")
+        snapshots = True
+    if n_steps is not None:
+        n_steps = int(n_steps)
+        if n_steps < 1:
+            raise ValueError(f"n_steps: must be a positive integer, got {n_steps}")
+    if int(max_steps_per_output) < 1:
+        raise ValueError(f"max_steps_per_output: must be >= 1, got {max_steps_per_output}")
+    t0 = jnp.asarray(t_start, dtype)
+    max_steps = int(max_steps_per_output)
+    if not is_concrete((particles, config, times, t0)):
+        result = _simulate_jit(integrator, particles, config, t0, times, n_steps, max_steps,
+                               snapshots)
+        return checked(result, config, [
+            (result.overflow, OVERFLOW),
+            (~result.complete, f"an output interval was not finished within "
+                               f"max_steps_per_output={max_steps} steps; raise it, add "
+                               "output_times, or run eagerly (it then re-runs longer)"),
+        ], where="simulate")
+    return _simulate_eagerly(integrator, particles, config, t0, times, n_steps, max_steps,
+                             snapshots)
+
+
+def _simulate_eagerly(integrator, particles, config, t0, times, n_steps, max_steps,
+                      snapshots) -> SimulationResult:
+    """`simulate` outside a trace: compiled without host callbacks (cacheable), flags checked
+    here; re-runs with bigger neighbour buffers or a longer scan until the run is valid."""
+    import types
+    import warnings
+
+    checks = config.checks
+    cfg = _unchecked(config)
+    span = float(np.asarray(times)[-1]) - float(t0)
+    intervals = np.diff(np.concatenate([[float(t0)], np.asarray(times, dtype=float)]))
+    for attempt in range(12):
+        result = _simulate_jit(integrator, particles, cfg, t0, times, n_steps, max_steps,
+                               snapshots, stop_on_overflow=n_steps is None)
+        if checks == "off":
+            return result
+        if bool(result.unconverged):
+            raise RuntimeError(f"simulate: {_UNCONVERGED}")
+        if bool(result.overflow):
+            state = types.SimpleNamespace(particles=result.particles, t=result.t,
+                                          nb_stats=result.neighbour_stats)
+            cfg, cap = _grown_config(cfg, state, particles, 1.5 * 1.5**min(attempt, 4),
+                                     float(t0))
+            warnings.warn(f"simulate: the neighbour list overflowed at t = "
+                          f"{float(result.t):.6g}; running again with bigger buffers "
+                          f"({_describe(cap)}; pass config.replace(neighbours=...) with them "
+                          "to skip this)", RuntimeWarning, stacklevel=3)
+            continue
+        if not bool(result.complete):
+            done = float(result.t) - float(t0)
+            rate = int(result.steps) / max(done, 1e-300)  # steps per unit time so far
+            need = math.ceil(1.25 * rate * float(np.max(intervals))) if done > 0 else 0
+            new = max(2 * max_steps, need)
+            warnings.warn(f"simulate: an output interval took more than max_steps_per_output="
+                          f"{max_steps} steps (t = {float(result.t):.6g} of {span:.6g}); "
+                          f"running again with {new} (pass max_steps_per_output={new} or "
+                          "more output_times to skip this)", RuntimeWarning, stacklevel=3)
+            max_steps = new
+            continue
+        return result
+    raise RuntimeError("simulate: no valid run after 12 attempts (neighbour buffers or step "
+                       "counts kept growing); use jspmhd.run, which continues from where "
+                       "a list overflowed")
+
+
+# ---------------------------------------------------------------------------------------
+# host driver
+
+
+def output_grid(t_start: float, t_end: float, output_every: float | None = None,
+                output_times=None) -> np.ndarray:
+    """The output times of a run after ``t_start``: ``output_times`` (filtered to
+    (t_start, t_end], t_end appended), or the grid k * output_every, k = 1, 2, ... (the same
+    grid whatever ``t_start``, so a restarted run has the same chunk boundaries), then t_end.
+    """
+    t_start, t_end = float(t_start), float(t_end)
+    if output_times is not None:
+        grid = np.asarray(output_times, dtype=float).ravel()
+        if np.any(np.diff(grid) <= 0):
+            raise ValueError("output_times: must be strictly increasing")
+    elif output_every is not None:
+        every = float(output_every)
+        if not every > 0:
+            raise ValueError(f"output_every: must be > 0, got {output_every}")
+        n = int(math.floor(t_end / every + 1e-9))
+        grid = every * np.arange(1, n + 1, dtype=float)
+    else:
+        grid = np.zeros(0)
+    tol = 1e-12 * max(abs(t_end), 1.0)
+    grid = grid[(grid > t_start + tol) & (grid < t_end - tol)]
+    return np.append(grid, t_end) if t_end > t_start + tol else grid
+
+
+class _Progress:
+    """Progress: a tqdm bar on stderr when it is a terminal, otherwise one log line per
+    snapshot (the CLI's log flushes every line, so a file or pipe sees them as they come).
+
+    Rates and the ETA are measured from the end of the first chunk (after compilation)."""
+
+    def __init__(self, enabled, t_start, t_end, n_particles, log):
+        self.enabled = enabled
+        self.tty = enabled and hasattr(sys.stderr, "isatty") and sys.stderr.isatty()
+        self.t_start, self.t_end, self.n = t_start, t_end, n_particles
+        self.log = log
+        self.base = None  # (wall time, t, steps) of the reference point
+        self.calls = 0
+        self.bar = None
+        if self.tty:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=float(t_end - t_start), unit="t", file=sys.stderr,
+                            bar_format="{l_bar}{bar}| t = {postfix}", dynamic_ncols=True,
+                            leave=True)
+
+    def _line(self, t, steps):
+        rate, eta = "?", "?"
+        if self.base is not None:
+            wall0, t0, steps0 = self.base
+            elapsed = _time.perf_counter() - wall0
+            if elapsed > 0 and t > t0:
+                rate = f"{self.n * (steps - steps0) / elapsed:.3g}"
+                eta = f"{elapsed * (self.t_end - t) / (t - t0):.0f} s"
+        return (f"t = {t:.4g}/{self.t_end:.4g}  steps {steps}  "
+                f"{rate} particle-steps/s  ETA {eta}")
+
+    def update(self, t, steps):
+        """Called after every chunk (and once before the first)."""
+        self.calls += 1
+        if self.calls <= 2:
+            self.base = (_time.perf_counter(), t, steps)
+        if self.bar is not None:
+            self.bar.n = min(float(t - self.t_start), self.bar.total)
+            self.bar.set_postfix_str(self._line(t, steps)[4:], refresh=False)
+            self.bar.refresh()
+
+    def clear(self):
+        """Make room for a log line (the bar is redrawn below it)."""
+        if self.bar is not None:
+            self.bar.clear()
+
+    def snapshot(self, index, t, steps):
+        if self.enabled and not self.tty:
+            self.log(f"snapshot {index}: {self._line(t, steps)}")
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+_COMPILED: dict = {}
+
+
+class _Compiled:
+    """AOT-compiled init/chunk functions, cached per (function, static arguments, shapes) for
+    the whole session; ``compile_time`` sums the compilations done through this instance."""
+
+    def __init__(self):
+        self.cache = _COMPILED
+        self.compile_time = 0.0
+
+    def __call__(self, name, fn, *args):
+        dynamic, static = eqx.partition(args, eqx.is_array)
+        leaves, treedef = jax.tree.flatten(dynamic)
+        static_leaves, static_def = jax.tree.flatten(static)
+        key = (name, treedef, static_def, tuple(static_leaves),
+               tuple((a.shape, a.dtype, getattr(a, "weak_type", False)) for a in leaves))
+        compiled = self.cache.get(key)
+        if compiled is None:
+            start = _time.perf_counter()
+            compiled = eqx.filter_jit(fn).lower(*args).compile()
+            self.compile_time += _time.perf_counter() - start
+            self.cache[key] = compiled
+        return compiled(*args)
+
+
+def _unchecked(config: Config) -> Config:
+    """The config the run's chunks are compiled with: no runtime checks traced (an
+    ``eqx.error_if`` is a host callback, and JAX cannot store a program with one in the
+    persistent compilation cache); the driver raises the same errors from the carried flags
+    (`_check_converged`)."""
+    return config if config.checks == "off" else dataclasses.replace(config, checks="off")
+
+
+def _check_converged(carry: _Carry, start_t: float) -> None:
+    if bool(carry.unconverged):
+        raise RuntimeError(f"{_UNCONVERGED} (in the steps after t = {start_t:.6g})")
+
+
+def _chunk_fn(integrator, config, carry, t1, length):
+    return _advance_adaptive(integrator, config, _reset(carry), t1, length,
+                             stop_on_overflow=True)
+
+
+def _restart_carry(integrator, particles, config, rates, t, step, div_B) -> _Carry:
+    """A loop state from stored values (the diagnostics row is a placeholder)."""
+    shapes = jax.eval_shape(_initial_carry, integrator, particles, config, t, step)
+    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), (shapes.row, shapes.nb_stats))
+    dtype = particles.x.dtype
+    return _Carry(
+        particles=particles, rates=rates, t=jnp.asarray(t, dtype),
+        step=jnp.asarray(step, jnp.int32), div_B=jnp.asarray(div_B, dtype),
+        overflow=jnp.zeros((), bool), nb_stats=zeros[1], row=zeros[0],
+        unconverged=jnp.zeros((), bool),
+    )
+
+
+# a new cell grid after h outgrew the cells is sized for this factor times the search radius
+# seen, so that h may grow that much again before the next regrid (and recompile)
+_REGRID_MARGIN = 1.5
+
+
+def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier: float,
+                  start_t: float = 0.0):
+    """A config with bigger neighbour buffers, sized for the state of ``carry`` (or
+    ``fallback`` if that is not finite) and for the list statistics seen while it overflowed
+    (never smaller than before). Returns (config, new capacity)."""
+    cap = config.neighbours
+    box = config.box
+    p = carry.particles
+    if not (np.all(np.isfinite(np.asarray(p.x))) and np.all(np.isfinite(np.asarray(p.h)))):
+        p = fallback
+    x, h = jnp.asarray(p.x), jnp.asarray(p.h)
+    stats = {k: float(v) for k, v in carry.nb_stats.items()}
+    seen_radius = stats.get("max_radius", 0.0)
+    try:
+        box.check_support(seen_radius)
+    except ValueError:
+        raise RuntimeError(
+            f"simulation: a smoothing length grew until its search radius ({seen_radius:.3g}) "
+            f"reaches half the periodic box between t = {float(start_t):.6g} and t = "
+            f"{float(carry.t):.6g}; the flow has run away (check u >= 0, or try a smaller "
+            "courant number)") from None
+    widths = np.asarray(box.size, dtype=float) / np.asarray(cap.cells_per_axis, dtype=float)
+    if any(c > 1 and seen_radius * (1 + 1e-6) >= w for c, w in zip(cap.cells_per_axis, widths)):
+        # h outgrew the cells: a coarser grid, sized afresh
+        new = _nb.allocate(x, h, box, support=cap.support, skin=cap.skin,
+                           capacity_multiplier=multiplier,
+                           min_cell_width=seen_radius * _REGRID_MARGIN).capacity
+    else:
+        new = _nb.reallocate(_nb.build(cap, x, h, box), x, h, box,
+                             capacity_multiplier=multiplier).capacity
+    need = math.ceil(multiplier * stats.get("max_count", 0))
+    if new.tail_rows > 0:  # rows stay sized for the typical count; the tail takes the rest
+        changes = {"tail_rows": max(new.tail_rows, _nb._round_up(
+                       math.ceil(multiplier * stats.get("max_tail_rows", 0)), 8)),
+                   "tail_neighbours": max(new.tail_neighbours, need - new.max_neighbours)}
+    else:
+        changes = {"max_neighbours": max(new.max_neighbours, need)}
+    if new.cells_per_axis == cap.cells_per_axis:  # occupancies were seen on this grid
+        changes["cell_capacity"] = max(new.cell_capacity,
+                                       math.ceil(multiplier * stats.get("max_occupancy", 0)))
+        if getattr(new, "stencil_capacity", None) is not None:
+            changes["stencil_capacity"] = max(
+                new.stencil_capacity, math.ceil(multiplier * stats.get("max_candidates", 0)))
+    new = dataclasses.replace(new, **changes)
+    if new == cap:  # nothing visible to grow: grow everything
+        grow = {"max_neighbours": math.ceil(multiplier * cap.max_neighbours),
+                "cell_capacity": math.ceil(multiplier * cap.cell_capacity)}
+        if cap.tail_rows > 0:
+            grow["tail_rows"] = math.ceil(multiplier * cap.tail_rows)
+            grow["tail_neighbours"] = math.ceil(multiplier * cap.tail_neighbours)
+        if getattr(cap, "stencil_capacity", None) is not None:
+            grow["stencil_capacity"] = math.ceil(multiplier * cap.stencil_capacity)
+        new = dataclasses.replace(cap, **grow)
+    new = new.capped(x.shape[0])
+    if new == cap:
+        raise RuntimeError(
+            "neighbours: the list overflows with every buffer at its largest (N particles); "
+            f"the flow has run away by t = {float(carry.t):.6g}")
+    return _with_capacity(config, new), new
+
+
+def _with_capacity(config: Config, capacity) -> Config:
+    """``config.replace(neighbours=capacity)`` keeping the float dtype of the leaves."""
+    dtype = jnp.asarray(config.hfact).dtype
+    return astype(config.replace(neighbours=capacity), dtype)
+
+
+def _describe(cap) -> str:
+    tail = (f" + {cap.tail_rows} tail rows of {cap.tail_neighbours}" if cap.tail_rows else "")
+    return (f"max_neighbours {cap.max_neighbours}{tail}, cell_capacity {cap.cell_capacity}, "
+            f"cells {'x'.join(map(str, cap.cells_per_axis))}")
+
+
+def _to_numpy_rows(rows: dict, valid) -> dict:
+    keep = np.asarray(valid, dtype=bool)
+    return {k: np.asarray(v)[keep] for k, v in rows.items()}
+
+
+def _single_row(row: dict) -> dict:
+    return {k: np.asarray(v)[None] for k, v in row.items()}
+
+
+def _concat(series: list[dict]) -> dict:
+    if not series:
+        return {}
+    return {k: np.concatenate([s[k] for s in series]) for k in series[0]}
+
+
+def _print_flushed(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def _write(writer, carry: _Carry, config: Config, rows: dict) -> None:
+    """The snapshot of ``carry`` and the diagnostics rows since the last one; a failed write
+    (e.g. a full disk) raises one OSError that says what the output still holds."""
+    index = writer.n_snapshots
+    try:
+        writer.write_snapshot(carry.particles, time=float(carry.t), step=int(carry.step),
+                              config=config, div_B=carry.div_B, rates=carry.rates,
+                              rows=rows or None)
+    except OSError as err:
+        reason = getattr(err, "strerror", None) or str(err).splitlines()[0]
+        held = f"snapshots 0-{index - 1}" if index else "no snapshot"
+        raise OSError(
+            f"{writer.path}: could not write snapshot {index} at t = {float(carry.t):.6g} "
+            f"({reason}); the output holds {held} (readable; free space and resume it)"
+        ) from None
+
+
+def run(
+    particles: Particles,
+    config: Config,
+    t_end: float,
+    *,
+    output_times=None,
+    output_every: float | None = None,
+    out=None,
+    progress: bool = True,
+    problem: str | None = None,
+    log: Callable[[str], object] | None = _print_flushed,
+    integrator: AbstractIntegrator | str | None = None,
+    steps_per_chunk: int = 64,
+    capacity_multiplier: float = 1.5,
+    callback: Callable | None = None,
+    metadata: dict | None = None,
+    _restart: dict | None = None,
+) -> tuple[Particles, dict[str, np.ndarray]]:
+    """Run a simulation on the host: chunked `simulate` with IO, progress and overflow handling.
+
+    The run advances output interval by output interval; each interval is advanced in chunks
+    of at most ``steps_per_chunk`` adaptive steps (one compiled ``lax.scan``). After every
+    chunk the neighbour-overflow flag is checked: a chunk stops before the step whose list
+    overflowed, the buffers are re-allocated (bigger ``config.neighbours``, one recompile),
+    the run goes on from that state and the event is logged. After every interval the
+    snapshot and the new diagnostics rows are written to ``out`` (HDF5, flushed). Ctrl-C
+    (KeyboardInterrupt) closes the file, so that it holds every snapshot written so far, and
+    re-raises.
+
+    Args:
+        particles: initial `Particles`.
+        config: the `Config` (``config.neighbours`` allocated here if None).
+        t_end: end time.
+        output_times: times of the snapshots after t = 0 (t_end is always one); or
+        output_every: snapshot interval (snapshots at k * output_every and t_end).
+            Neither: snapshots at the start and at t_end only.
+        out: HDF5 file path (None: no file).
+        progress: show progress (a bar on a terminal, log lines otherwise).
+        problem: problem name stored in the file.
+        log: where log lines go (``print``; None silences them).
+        integrator: `jspmhd.integrate.Leapfrog` (default) or another integrator / name.
+        steps_per_chunk: steps per compiled chunk (progress granularity).
+        capacity_multiplier: headroom of re-allocated neighbour buffers.
+        callback: ``callback(index, particles, t)`` called after every snapshot is written
+            (index 0 is the initial state).
+        metadata: extra JSON-serialisable root attributes of the file (e.g. the problem
+            parameters).
+
+    Returns:
+        (final particles, diagnostics time series: dict of numpy arrays, one row per step plus
+        the initial state: time, step, dt, dt_max, kinetic_energy, thermal_energy,
+        magnetic_energy, total_energy, momentum (n, 3), angular_momentum, B_integral,
+        divB_mean, divB_max). A resumed run returns the rows of the whole run (file + new).
+    """
+    from . import io as _io
+
+    integrator = get_integrator(integrator)
+    config = _prepare(particles, config)
+    check_particles(particles, config)
+    dtype = particles.x.dtype
+    steps_per_chunk = int(steps_per_chunk)
+    if steps_per_chunk < 1:
+        raise ValueError(f"steps_per_chunk: must be >= 1, got {steps_per_chunk}")
+
+    restart = _restart or {}
+    t_start = float(restart.get("time", 0.0))
+    if not float(t_end) > t_start:
+        raise ValueError(f"t_end: must be greater than the start time {t_start:g}, got {t_end}")
+    if output_times is None and output_every is None:
+        output_every = restart.get("output_every")
+        output_times = restart.get("output_times")
+    times = output_grid(t_start, t_end, output_every, output_times)
+    compiled = _Compiled()
+    wall0 = _time.perf_counter()
+    n = particles.n
+    bar = _Progress(progress, t_start, float(t_end), n, log or (lambda _msg: None))
+
+    def say(msg):
+        if log is not None:
+            bar.clear()
+            log(msg)
+
+    writer = None
+    series: list[dict] = list(restart.get("series", []))
+    try:
+        if out is not None:
+            attrs = dict(metadata or {})
+            attrs.update(t_end=float(t_end), integrator=integrator.name,
+                         output_every=output_every,
+                         output_times=None if output_times is None else
+                         [float(t) for t in np.ravel(output_times)])
+            writer = _io.Writer(out, config=config, problem=problem, attrs=attrs,
+                                append=bool(restart))
+        if restart:
+            carry = _restart_carry(integrator, particles, config, restart["rates"],
+                                   jnp.asarray(t_start, dtype), restart["step"],
+                                   restart["div_B"])
+            index = int(restart["index"])
+        else:
+            for attempt in range(10):
+                carry = compiled("init", _initial_carry, integrator, particles,
+                                 _unchecked(config), jnp.asarray(0.0, dtype),
+                                 jnp.asarray(0, jnp.int32))
+                _check_converged(carry, 0.0)
+                if not bool(carry.overflow):
+                    break
+                config, cap = _grown_config(config, carry, particles,
+                                            capacity_multiplier * 1.5**attempt)
+                say(f"neighbours: list overflowed in the initial evaluation; re-allocated "
+                    f"({_describe(cap)})")
+            else:
+                raise RuntimeError("neighbours: could not size the neighbour list")
+            index = 0
+            series.append(_single_row(carry.row))
+            if writer is not None:
+                _write(writer, carry, config, series[-1])
+            if callback is not None:
+                callback(0, carry.particles, 0.0)
+
+        bar.update(float(carry.t), int(carry.step))
+        for t1 in times:
+            t1_arr = jnp.asarray(t1, dtype)
+            new_rows = []
+            failures = 0
+            while float(carry.t) < float(t1_arr):
+                start = carry
+                new, (rows, valid) = compiled("chunk", _chunk_fn, integrator,
+                                              _unchecked(config), start, t1_arr,
+                                              steps_per_chunk)
+                _check_converged(new, float(start.t))
+                progressed = int(new.step) > int(start.step)
+                if progressed:
+                    t_now = float(new.t)
+                    if not (np.isfinite(t_now)
+                            and np.isfinite(float(new.row["total_energy"]))):
+                        raise FloatingPointError(
+                            f"simulation: non-finite state in steps {int(start.step) + 1}-"
+                            f"{int(new.step)} (after t = {float(start.t):.6g}); try a smaller "
+                            "courant number"
+                        )
+                    carry = new
+                    new_rows.append(_to_numpy_rows(rows, valid))
+                    bar.update(t_now, int(carry.step))
+                if bool(new.overflow):
+                    # the chunk stopped before the step whose list overflowed: grow the
+                    # buffers (one recompile) and go on from the last valid state
+                    failures = 0 if progressed else failures + 1
+                    if failures >= 10:
+                        raise RuntimeError(
+                            "neighbours: the list still overflows after 10 re-allocations "
+                            "(is a periodic box shorter than twice the kernel support?)")
+                    config, cap = _grown_config(config, new, start.particles,
+                                                capacity_multiplier * 1.5**failures,
+                                                float(start.t))
+                    say(f"neighbours: list overflowed in step {int(new.step) + 1} (t = "
+                        f"{float(new.t):.6g}); re-allocated ({_describe(cap)}) and going on")
+                elif not progressed:
+                    raise RuntimeError(f"simulation: no progress at t = {float(new.t):.6g}")
+            index += 1
+            chunk_rows = _concat(new_rows)
+            series.append(chunk_rows)
+            if writer is not None:
+                _write(writer, carry, config, chunk_rows)
+            bar.snapshot(index, float(carry.t), int(carry.step))
+            if callback is not None:
+                callback(index, carry.particles, float(carry.t))
+        bar.close()
+    except KeyboardInterrupt:
+        bar.clear()
+        if writer is not None:
+            say(f"interrupted: {writer.n_snapshots} snapshot(s) in {writer.path}")
+        raise
+    finally:
+        if writer is not None:
+            failing = sys.exc_info()[0] is not None
+            try:
+                writer.close()
+            except OSError as err:
+                if not failing:
+                    raise
+                say(str(err))  # the run's own error is the one raised
+
+    wall = _time.perf_counter() - wall0
+    steps = int(carry.step) - int(restart.get("step", 0))
+    rate = n * steps / max(wall - compiled.compile_time, 1e-9)
+    say(f"done: t = {float(carry.t):.6g}, {steps} steps in {wall:.2f} s (compile "
+        f"{compiled.compile_time:.2f} s), {rate:.3g} particle-steps/s")
+    run.last_stats = dict(wall_time=wall, compile_time=compiled.compile_time, steps=steps,
+                          particle_steps_per_second=rate, n_particles=n, config=config)
+    return carry.particles, _concat([s for s in series if s])
+
+
+run.last_stats = {}
+
+
+def resume(path, t_end: float | None = None, *, index: int = -1, out=None, **kwargs):
+    """Continue a run from a snapshot of its HDF5 file (default: the last one).
+
+    The run continues with the stored state, carried rates, time, step, config (neighbour
+    capacities included) and output grid, so on the same machine and dtype it reproduces
+    the uninterrupted run bitwise. The snapshots after ``index`` and their diagnostics rows
+    are removed from the file, then new ones are appended (``out=None``: the same file).
+
+    Args:
+        path: the HDF5 file of the run.
+        t_end: end time (default: the run's stored t_end).
+        index: snapshot to continue from.
+        out: write to a different file instead (a copy of the file up to ``index``).
+        **kwargs: passed to `run` (progress, log, callback, steps_per_chunk, ...).
+
+    Returns: as `run`.
+    """
+    from . import io as _io
+
+    state = _io.load_restart(path, index=index)
+    attrs = state["attrs"]
+    if state["config"] is None:
+        raise ValueError(f"restart: the config stored in {path} cannot be rebuilt")
+    if t_end is None:
+        t_end = float(attrs["t_end"])
+    target = path if out is None else out
+    log = kwargs.get("log", print)
+    if float(t_end) <= float(state["time"]):
+        if out is None and _io.consolidate(path):
+            # a run killed after its last snapshot, before its file was written: finish that
+            if log is not None:
+                log(f"{path}: the run had reached t = {float(state['time']):.6g}; wrote its "
+                    "file from the journal")
+            return state["particles"], _io.read(path, snapshots=False).diagnostics
+        raise ValueError(f"t_end: the run in {path} already reached t = "
+                         f"{float(state['time']):.6g}; give a later end time (--t-end)")
+    _io.truncate_copy(path, target, state["index"])
+    series = [_io.read(target, snapshots=False).diagnostics]
+    restart = dict(
+        time=state["time"], step=state["step"], rates=state["rates"], div_B=state["div_B"],
+        index=state["index"], series=[s for s in series if s],
+        output_every=attrs.get("output_every"), output_times=attrs.get("output_times"),
+    )
+    metadata = {k: attrs[k] for k in ("problem_parameters", "dtype") if k in attrs}
+    kwargs.setdefault("integrator", attrs.get("integrator"))
+    return run(state["particles"], state["config"], t_end, out=target,
+               problem=attrs.get("problem"), metadata=metadata, _restart=restart, **kwargs)
+
