@@ -48,6 +48,7 @@ from ._state import Box, Particles, astype
 
 __all__ = [
     "RunData",
+    "SnapshotWriteError",
     "Writer",
     "config_from_dict",
     "config_to_dict",
@@ -139,6 +140,15 @@ def _version() -> str:
     return __version__
 
 
+class SnapshotWriteError(OSError):
+    """A snapshot part could not be written (e.g. a full disk); the message says what the
+    output still holds. Attribute ``index``: the snapshot that failed."""
+
+    def __init__(self, message: str, index: int):
+        super().__init__(message)
+        self.index = index
+
+
 class Writer:
     """Writes one run's output crash-safely (see the module doc): a journal directory while
     the run goes on, consolidated into the single run file by `close`.
@@ -155,14 +165,27 @@ class Writer:
         append: continue the journal that `truncate_copy` prepared (restart): its root
             attributes are kept, except those given in ``attrs``.
         fsync: sync every part to disk before it counts (a power cut loses nothing written).
+        background: write the parts in a background thread, in order, so that the next
+            steps compute meanwhile (``write_snapshot`` copies the arrays to the host first;
+            ``on_written`` callbacks say when a part is on disk). A failed write is raised
+            by the next call (``write_snapshot``, `wait`, `close`) as `SnapshotWriteError`.
     """
 
     def __init__(self, path, *, config: Config, problem: str | None = None,
-                 attrs: dict | None = None, append: bool = False, fsync: bool = True):
+                 attrs: dict | None = None, append: bool = False, fsync: bool = True,
+                 background: bool = True):
         self.path = str(path)
         self.journal = journal_path(path)
         self.fsync = fsync
         self.closed = False
+        self._pool = None
+        if background:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="jspmhd-io")
+        self._pending: list = []
+        self._error: SnapshotWriteError | None = None
+        self._reported = False  # the failure was raised to the caller already
         if append:
             if not self.journal.is_dir():
                 raise ValueError(f"{self.path}: no journal to append to (truncate_copy first)")
@@ -193,8 +216,9 @@ class Writer:
 
     def write_snapshot(self, particles: Particles, *, time: float, step: int,
                        config: Config | None = None, div_B=None, rates=None,
-                       rows: dict | None = None) -> int:
-        """Write a snapshot (one part file, atomically); returns its index.
+                       rows: dict | None = None, on_written=None) -> int:
+        """Write a snapshot (one part file, atomically; in the background thread if the
+        writer has one); returns its index.
 
         Args:
             particles: the state (its cache h, rho, pressure is what is written).
@@ -204,48 +228,114 @@ class Writer:
             rates: the carried `jspmhd.integrate.Rates` (optional; restart needs them).
             rows: the diagnostics rows since the previous snapshot (dict of arrays with a
                 common leading length), stored with it.
+            on_written: called with no arguments once the part is on disk.
+
+        Raises: `SnapshotWriteError` (an OSError) for this or an earlier snapshot's write.
         """
+        self._raise_failed()
         if "n_particles" not in self.attrs:
             self.attrs["n_particles"] = particles.n
             self.attrs["dtype"] = str(np.asarray(particles.x).dtype)
             self._write_header()
         index = self.n_snapshots
+        # host copies now (the device arrays may be donated or overwritten by later steps)
         data = {name: np.asarray(getattr(particles, name)) for name in _STATE}
         data.update(B=data["Brho"] * data["rho"][:, None],
                     u=_internal_energy(data, particles.energy_variable),
                     P=np.asarray(particles.pressure))
         if div_B is not None:
             data["divB"] = np.asarray(div_B)
+        host_rates = None if rates is None else {
+            name: np.asarray(getattr(rates, name)) for name in (*_RATES, "dt")}
+        host_rows = {key: np.asarray(value) for key, value in (rows or {}).items()}
+        neighbours = None if config is None else json.dumps(
+            _capacity_to_dict(config.neighbours))
 
         def fill(f):
             g = f.create_group(_PART_GROUP)
             g.attrs["time"] = float(time)
             g.attrs["step"] = int(step)
-            if config is not None:
-                g.attrs["neighbours"] = json.dumps(_capacity_to_dict(config.neighbours))
+            if neighbours is not None:
+                g.attrs["neighbours"] = neighbours
             for name, value in data.items():
                 g.create_dataset(name, data=value)
-            if rates is not None:
+            if host_rates is not None:
                 r = g.create_group("rates")
-                for name in _RATES:
-                    r.create_dataset(name, data=np.asarray(getattr(rates, name)))
-                r.create_dataset("dt", data=np.asarray(rates.dt))
+                for name, value in host_rates.items():
+                    r.create_dataset(name, data=value)
             d = f.create_group("diagnostics")
-            for key, value in (rows or {}).items():
-                d.create_dataset(key, data=np.asarray(value))
+            for key, value in host_rows.items():
+                d.create_dataset(key, data=value)
 
-        _write_part(self.journal / _part_name(index), fill, self.fsync)
+        def job():
+            try:
+                _write_part(self.journal / _part_name(index), fill, self.fsync)
+            except OSError as err:
+                reason = getattr(err, "strerror", None) or str(err).splitlines()[0]
+                held = f"snapshots 0-{index - 1}" if index else "no snapshot"
+                raise SnapshotWriteError(
+                    f"{self.path}: could not write snapshot {index} at t = {float(time):.6g} "
+                    f"({reason}); the output holds {held} (readable; free space and resume "
+                    "it)", index) from None
+            if on_written is not None:
+                on_written()
+
         self.n_snapshots = index + 1
+        if self._pool is None:
+            try:
+                job()
+            except SnapshotWriteError as err:
+                self._error = err
+                self._reported = True
+                raise
+        else:
+            self._pending.append(self._pool.submit(job))
         return index
 
+    def _raise_failed(self, block: bool = False) -> None:
+        """Collect the finished background writes (all of them with ``block``); raise the
+        first failure. After a failure no further part is written."""
+        still = []
+        for future in self._pending:
+            if not (block or future.done()):
+                still.append(future)
+                continue
+            err = future.exception()
+            if err is not None and self._error is None:
+                if not isinstance(err, SnapshotWriteError):
+                    raise err
+                self._error = err
+        self._pending = still
+        if self._error is not None:
+            self._reported = True
+            raise self._error
+
+    def wait(self) -> None:
+        """Block until every snapshot submitted so far is on disk; raise a failed write's
+        `SnapshotWriteError`."""
+        self._raise_failed(block=True)
+
     def close(self) -> None:
-        """Consolidate the journal into the run file (atomically) and remove it. On an error
-        (e.g. a full disk) the journal is kept, still readable and resumable, and OSError
-        is raised."""
+        """Wait for the pending writes, then consolidate the journal into the run file
+        (atomically) and remove it. A failed snapshot write not yet raised is raised after
+        the consolidation (the file then holds the snapshots before it); if the file cannot
+        be written (e.g. a full disk) the journal is kept, still readable and resumable, and
+        OSError is raised."""
         if self.closed:
             return
         self.closed = True
+        reported = self._reported
+        failed = None
+        try:
+            self.wait()
+        except SnapshotWriteError as err:
+            failed = err
+        finally:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True)
         consolidate(self.path, fsync=self.fsync)
+        if failed is not None and not reported:
+            raise failed
 
     def __enter__(self):
         return self

@@ -45,7 +45,9 @@ bitwise on the same machine and dtype.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import math
 import sys
 import time as _time
@@ -659,21 +661,13 @@ def _print_flushed(msg: str) -> None:
     print(msg, flush=True)
 
 
-def _write(writer, carry: _Carry, config: Config, rows: dict) -> None:
-    """The snapshot of ``carry`` and the diagnostics rows since the last one; a failed write
-    (e.g. a full disk) raises one OSError that says what the output still holds."""
-    index = writer.n_snapshots
-    try:
-        writer.write_snapshot(carry.particles, time=float(carry.t), step=int(carry.step),
-                              config=config, div_B=carry.div_B, rates=carry.rates,
-                              rows=rows or None)
-    except OSError as err:
-        reason = getattr(err, "strerror", None) or str(err).splitlines()[0]
-        held = f"snapshots 0-{index - 1}" if index else "no snapshot"
-        raise OSError(
-            f"{writer.path}: could not write snapshot {index} at t = {float(carry.t):.6g} "
-            f"({reason}); the output holds {held} (readable; free space and resume it)"
-        ) from None
+def _write(writer, carry: _Carry, config: Config, rows: dict, on_written=None) -> None:
+    """The snapshot of ``carry`` and the diagnostics rows since the last one (written in the
+    writer's background thread; a failed write is raised as one OSError that says what the
+    output still holds)."""
+    writer.write_snapshot(carry.particles, time=float(carry.t), step=int(carry.step),
+                          config=config, div_B=carry.div_B, rates=carry.rates,
+                          rows=rows or None, on_written=on_written)
 
 
 def run(
@@ -838,14 +832,22 @@ def run(
             chunk_rows = _concat(new_rows)
             series.append(chunk_rows)
             if writer is not None:
-                _write(writer, carry, config, chunk_rows)
-            bar.snapshot(index, float(carry.t), int(carry.step))
+                # the progress line once the snapshot is on disk (a killed run holds every
+                # snapshot whose line was printed)
+                line = functools.partial(bar.snapshot, index, float(carry.t), int(carry.step))
+                _write(writer, carry, config, chunk_rows, on_written=line)
+            else:
+                bar.snapshot(index, float(carry.t), int(carry.step))
             if callback is not None:
                 callback(index, carry.particles, float(carry.t))
+        if writer is not None:
+            writer.wait()  # every snapshot on disk (and its line printed) before "done"
         bar.close()
     except KeyboardInterrupt:
         bar.clear()
         if writer is not None:
+            with contextlib.suppress(OSError):
+                writer.wait()
             say(f"interrupted: {writer.n_snapshots} snapshot(s) in {writer.path}")
         raise
     finally:

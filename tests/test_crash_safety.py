@@ -167,8 +167,8 @@ def test_journal_reads_as_the_file_and_restarts_from_it(state, tmp_path, monkeyp
     run(p, cfg, T_END, output_every=EVERY, out=ref, log=None, steps_per_chunk=4)
     assert ref.exists() and not io.journal_path(ref).exists()
     close = io.Writer.close
-    # a run killed after snapshot 2 (no consolidation: what SIGKILL leaves)
-    monkeypatch.setattr(io.Writer, "close", lambda self: None)
+    # a run killed after snapshot 2 is on disk (no consolidation: what SIGKILL leaves)
+    monkeypatch.setattr(io.Writer, "close", io.Writer.wait)
     killed = tmp_path / "killed.h5"
     with pytest.raises(SystemExit):
         run(p, cfg, T_END, output_every=EVERY, out=killed, log=None, steps_per_chunk=4,
@@ -186,7 +186,7 @@ def test_journal_reads_as_the_file_and_restarts_from_it(state, tmp_path, monkeyp
     # a restart killed in its turn: base (the file, 2 of its 4 snapshots in use) + parts
     io.truncate_copy(ref, ref, 1)
     assert io.read(ref).unfinished and len(io.read(ref).snapshots) == 2
-    monkeypatch.setattr(io.Writer, "close", lambda self: None)
+    monkeypatch.setattr(io.Writer, "close", io.Writer.wait)
     with pytest.raises(SystemExit):
         resume(ref, log=None, steps_per_chunk=4, callback=_stop_at(3))
     monkeypatch.setattr(io.Writer, "close", close)
