@@ -25,7 +25,7 @@ import jax.numpy as jnp  # noqa: E402
 
 import jspmhd  # noqa: E402
 from jspmhd.problems import get_problem  # noqa: E402
-from jspmhd.simulate import run  # noqa: E402
+from jspmhd.simulation import run  # noqa: E402
 
 
 def main(argv=None) -> dict:

@@ -34,7 +34,7 @@ from jspmhd import lagrangian  # noqa: E402
 from jspmhd import neighbours as nb  # noqa: E402
 from jspmhd.density import density_on_list  # noqa: E402
 from jspmhd.integrate import Leapfrog  # noqa: E402
-from jspmhd.simulate import _initial_carry, _take_step  # noqa: E402
+from jspmhd.simulation import _initial_carry, _take_step  # noqa: E402
 
 
 def _time(fn, repeats):

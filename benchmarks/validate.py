@@ -33,7 +33,7 @@ import jspmhd
 from jspmhd.exact import mhd_riemann
 from jspmhd.problems import blast_wave, brio_wu, linear_wave, linear_wave_period, orszag_tang
 from jspmhd.problems.brio_wu import BRIO_WU_GAMMA, BRIO_WU_LEFT, BRIO_WU_RESOLUTION, BRIO_WU_RIGHT
-from jspmhd.simulate import run
+from jspmhd.simulation import run
 from jspmhd.validation import (
     closest_pair,
     energy_error,

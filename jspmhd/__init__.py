@@ -1,16 +1,14 @@
 """jspmhd: differentiable smoothed particle magnetohydrodynamics in JAX.
 
-Importing the package enables float64 (``jax_enable_x64``) unless the environment variable
-``JSPMHD_FLOAT32=1`` is set; float32 runs are also possible with x64 on by building the state
-and config in float32 (``jspmhd.astype(tree, jnp.float32)``).
+Importing the package enables float64 (``jax_enable_x64``) on CPU, and leaves float32 the
+default on accelerators (GPUs); ``JSPMHD_FLOAT32=1`` or ``JSPMHD_FLOAT64=1`` choose either
+anywhere. float32 runs are also possible with x64 on by building the state and config in
+float32 (``jspmhd.astype(tree, jnp.float32)``).
 """
 
 import os
 
 import jax
-
-if os.environ.get("JSPMHD_FLOAT32", "0") != "1":
-    jax.config.update("jax_enable_x64", True)
 
 # XLA:CPU's YNNPACK fusions turn the neighbour sums of the force loop into one slow library
 # call (measured 2x slower for the whole right-hand side); switch them off unless the user
@@ -22,6 +20,32 @@ if "ynn_fusion" not in os.environ.get("XLA_FLAGS", "") and os.environ.get(
     os.environ["XLA_FLAGS"] = (
         os.environ.get("XLA_FLAGS", "") + " --xla_cpu_experimental_ynn_fusion_type="
     ).strip()
+
+
+def _float64_by_default() -> bool:
+    """float64 on CPU; float32 on accelerators (GPUs run float64 at a fraction of the speed),
+    unless ``JSPMHD_FLOAT32=1`` or ``JSPMHD_FLOAT64=1`` says otherwise."""
+    if os.environ.get("JSPMHD_FLOAT32", "0") == "1":
+        return False
+    if os.environ.get("JSPMHD_FLOAT64", "0") == "1":
+        return True
+    platforms = os.environ.get("JAX_PLATFORMS", "") or str(jax.config.jax_platforms or "")
+    if platforms.split(",")[0].strip().lower() == "cpu":
+        return True
+    try:
+        return jax.default_backend() == "cpu"
+    except RuntimeError:  # no backend at all: let JAX report it at first use
+        return True
+
+
+if _float64_by_default():
+    jax.config.update("jax_enable_x64", True)
+
+
+def default_dtype() -> str:
+    """The float dtype new states get: ``"float64"`` if JAX's 64-bit mode is on (the default
+    on CPU), else ``"float32"`` (the default on GPUs)."""
+    return "float64" if jax.config.jax_enable_x64 else "float32"
 
 
 
@@ -99,6 +123,7 @@ __all__ = [
     "QuinticSpline",
     "WendlandC4",
     "astype",
+    "default_dtype",
     "check_particles",
     "density",
     "derivatives",

@@ -106,8 +106,9 @@ def _build_parser() -> _Parser:
     r.add_argument("--set", action="append", default=[], metavar="key=value",
                    help="config parameter (e.g. courant=0.2, viscosity.alpha_min=0.05) or "
                         "problem parameter; repeatable")
-    r.add_argument("--dtype", default="float64",
-                   help="float64 (default) or float32 (the h-solve tolerance follows the dtype)")
+    r.add_argument("--dtype", default=None,
+                   help="float64 (the default on CPU) or float32 (the default on GPUs); the "
+                        "h-solve tolerance follows the dtype")
     r.add_argument("--no-plot", action="store_true", help="do not write a PNG")
     r.add_argument("--quiet", action="store_true", help="no progress output")
 
@@ -151,15 +152,12 @@ def _log(msg: str) -> None:
 
 @contextlib.contextmanager
 def _precision(dtype: str):
-    """float32: JAX's 64-bit mode off while the command runs (as ``JSPMHD_FLOAT32=1``), so
-    that every array of the run is 32-bit; restored afterwards."""
-    if dtype != "float32":
-        yield
-        return
+    """JAX's 64-bit mode on for float64, off for float32 (as ``JSPMHD_FLOAT32=1``) while the
+    command runs, so that every array of the run has that precision; restored afterwards."""
     import jax
 
     previous = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", False)
+    jax.config.update("jax_enable_x64", dtype == "float64")
     try:
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="Explicitly requested dtype")
@@ -169,9 +167,12 @@ def _precision(dtype: str):
 
 
 def _cmd_run(args) -> int:
-    if args.dtype not in ("float32", "float64"):
+    if args.dtype not in (None, "float32", "float64"):
         raise UsageError(f"--dtype: unknown {args.dtype!r}; allowed: float32, float64")
-    dtype = args.dtype
+    from . import default_dtype
+
+    args.dtype_given = args.dtype is not None
+    dtype = args.dtype = args.dtype or default_dtype()
     if args.restart is not None:
         from . import io as _io
 
@@ -189,7 +190,7 @@ def _run_command(args) -> int:
     log = (lambda _m: None) if args.quiet else _log
 
     if args.restart is not None:
-        if args.resolution is not None or args.set or args.dtype != "float64" or \
+        if args.resolution is not None or args.set or args.dtype_given or \
                 args.output_every is not None:
             raise UsageError("--restart: cannot be combined with --resolution, --set, --dtype "
                              "or --output-every (the run continues as it was set up)")
@@ -278,6 +279,9 @@ def _cmd_info(args) -> int:
           f"dtype {a.get('dtype', '?')}, energy variable {a.get('energy_variable', '?')}")
     if a.get("problem_parameters"):
         print(f"parameters:  {a['problem_parameters']}")
+    if data.unfinished:
+        print(f"status:      unfinished: read from the journal {args.file}.parts (the run was "
+              f"killed or is running); `jspmhd run --restart {args.file}` continues it")
     times = data.times
     if len(times):
         last = data.snapshots[-1]

@@ -30,3 +30,15 @@ def test_side_by_side_runs_at_toy_size(capsys):
     assert row["cold"]["steps"] > 0 and row["warm"]["steps"] == row["cold"]["steps"]
     # the rerun loads what the first run compiled
     assert row["warm"]["compile"] < row["cold"]["compile"]
+
+
+def test_bench_devices_runs_at_toy_size(capsys):
+    bench = _load("bench_devices")
+    rows = bench.main(["--cases", "2d:12", "--repeats", "1"])
+    rows += bench.main(["--cases", "3d:6", "--dtypes", "float32", "--repeats", "1"])
+    out = capsys.readouterr().out
+    assert out.startswith("device: cpu")
+    assert len(rows) == 3 and all("error" not in r for r in rows), rows
+    assert [(r["n"], r["dtype"]) for r in rows] == [(144, "float32"), (144, "float64"),
+                                                    (216, "float32")]
+    assert all(r["rhs_ms"] > 0 and r["particle_steps_per_s"] > 0 for r in rows)

@@ -161,7 +161,7 @@ def _stop_at(index):
     return callback
 
 
-def test_journal_reads_as_the_file_and_restarts_from_it(state, tmp_path, monkeypatch):
+def test_journal_reads_as_the_file_and_restarts_from_it(state, tmp_path, monkeypatch, capsys):
     p, cfg = state
     ref = tmp_path / "ref.h5"
     run(p, cfg, T_END, output_every=EVERY, out=ref, log=None, steps_per_chunk=4)
@@ -177,6 +177,9 @@ def test_journal_reads_as_the_file_and_restarts_from_it(state, tmp_path, monkeyp
     assert journal.is_dir() and not killed.exists()
     data = io.read(killed)
     assert data.unfinished and len(data.snapshots) == 3
+    capsys.readouterr()
+    assert main(["info", str(killed)]) == 0
+    assert "status:      unfinished" in capsys.readouterr().out
     assert data.diagnostics["step"][-1] == data.snapshots[-1]["step"]
     # resume in place from snapshot 1 (part 2 dropped): bitwise the uninterrupted run
     monkeypatch.setattr(io.Writer, "close", close)
