@@ -38,26 +38,6 @@ def _density_pass(capacity, x, m, h, config: Config):
     return dens, nl.overflow, unconverged(config, dens.info, nl.overflow)
 
 
-@eqx.filter_jit
-def _assemble(config: Config, x, m, v, B, u, P, h, rho, fixed) -> Particles:
-    """The `Particles` of a solved state (one compiled program: eager jax.numpy would compile
-    every operation); exactly one of u and P is given."""
-    if u is None:
-        u = config.eos.internal_energy(rho, P)
-    Brho = B / rho[:, None]
-    if config.energy_variable == "total":
-        energy = u + 0.5 * jnp.sum(v**2, axis=-1) + 0.5 * jnp.sum(B**2, axis=-1) / rho
-    else:
-        energy = u
-    n = x.shape[0]
-    return Particles(
-        x=x, v=v, m=m, Brho=Brho, energy=energy, h=h, rho=rho,
-        pressure=config.eos.pressure(rho, u), fixed=fixed,
-        alpha=config.viscosity.initial(n), alpha_B=config.resistivity.initial(n),
-        alpha_u=config.conductivity.initial(n), energy_variable=config.energy_variable,
-    )
-
-
 def solve_density(x, m, h, config: Config):
     """Solve h and rho for positions x (N, ndim), masses m (N,), initial guess h (N,).
 
@@ -134,10 +114,20 @@ def make_particles(
     h, rho = np.asarray(h), np.asarray(rho)
     if (u is None) == (P is None):
         raise ValueError("make_particles: give exactly one of u and P")
-    if u is not None:
-        u = np.broadcast_to(np.asarray(u, dtype=float), (n,))
+    if u is None:
+        u = config.eos.internal_energy(rho, np.broadcast_to(np.asarray(P, float), (n,)))
+    u = np.broadcast_to(np.asarray(u, dtype=float), (n,))
+    Brho = B / rho[:, None]
+    if config.energy_variable == "total":
+        energy = u + 0.5 * np.sum(v**2, axis=-1) + 0.5 * np.sum(B**2, axis=-1) / rho
     else:
-        P = np.broadcast_to(np.asarray(P, dtype=float), (n,))
+        energy = u
     fixed = np.zeros((n,), bool) if fixed is None else np.asarray(fixed, bool)
-    particles = _assemble(config, x, m, v, B, u, P, h, rho, fixed)
+    arrays = dict(x=x, v=v, m=m, Brho=Brho, energy=energy, h=h, rho=rho,
+                  pressure=config.eos.pressure(rho, u), fixed=fixed)
+    particles = Particles(
+        **{k: jnp.asarray(a) for k, a in arrays.items()},
+        alpha=config.viscosity.initial(n), alpha_B=config.resistivity.initial(n),
+        alpha_u=config.conductivity.initial(n), energy_variable=config.energy_variable,
+    )
     return particles, config.replace(neighbours=capacity)
