@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -230,3 +231,26 @@ def test_shock_tube_inflow_keeps_a_uniform_stream_uniform():
     # the neighbour list overflows: checks="off" returns that state instead of re-running)
     still = simulate(p, cfg.replace(drift_fixed=False, checks="off"), 0.2).particles
     assert float(np.min(np.asarray(still.rho)[inside])) < 0.9
+
+
+def test_blast_wave_3d_sets_up_and_conserves():
+    """The registered 3D problem: a hot sphere in a periodic cube; its conservative equations
+    (config.ideal()) keep momentum and energy to round-off, and it steps."""
+    from conftest import energy_residual
+
+    p, c = get_problem("blast-wave-3d").setup(resolution=10)
+    assert p.n == 1000 and p.x.shape == (1000, 3) and c.box.periodic == (True,) * 3
+    hot = np.asarray(p.pressure) > 10.0
+    assert 0 < hot.sum() < 20
+    # a random velocity field, so that every term of de/dt is exercised (v = 0 at t = 0)
+    import equinox as eqx
+
+    v = 0.1 * np.random.default_rng(0).standard_normal((p.n, 3))
+    q = eqx.tree_at(lambda s: s.v, p, jnp.asarray(v))
+    d = jspmhd.derivatives(q, c.ideal())
+    m = np.asarray(p.m)[:, None]
+    dvdt = np.asarray(d.dvdt)
+    assert np.max(np.abs(np.sum(m * dvdt, 0))) < 1e-12 * np.sum(m * np.abs(dvdt))
+    assert energy_residual(q, d) < 1e-12
+    res = simulate(p, c, 2e-4)
+    assert bool(res.complete) and not bool(res.overflow) and int(res.steps) > 0

@@ -8,7 +8,7 @@ from ._registry import (
     get_problem,
     register_problem,
 )
-from .blast_wave import blast_wave
+from .blast_wave import blast_wave, blast_wave_3d
 from .brio_wu import brio_wu
 from .field_loop import field_loop
 from .linear_wave import linear_wave, linear_wave_period
@@ -24,6 +24,7 @@ __all__ = [
     "get_problem",
     "register_problem",
     "blast_wave",
+    "blast_wave_3d",
     "brio_wu",
     "field_loop",
     "linear_wave",

@@ -1,4 +1,4 @@
-"""The 2D adiabatic MHD blast wave (paper Fig. 2; Balsara 1998)."""
+"""The adiabatic MHD blast wave (paper Fig. 2 in 2D; Balsara 1998), and its 3D version."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from .._state import Box
 from ..setup import lattice, make_particles
 from ._registry import default_config, register_problem
 
-__all__ = ["blast_wave"]
+__all__ = ["blast_wave", "blast_wave_3d"]
 
 
 @register_problem(
@@ -28,6 +28,7 @@ def blast_wave(
     B0: float = 10.0 / np.sqrt(4.0 * np.pi),
     gamma: float = 1.4,
     smoothing: float = 0.0,
+    ndim: int = 2,
     config: Config | None = None,
     **config_changes,
 ):
@@ -40,13 +41,17 @@ def blast_wave(
         radius, p_in, p_out, rho0, B0, gamma: the problem's parameters.
         smoothing: width (in particle spacings) of a tanh smoothing of the pressure jump
             (0: sharp, as in the paper).
+        ndim: 2 (the paper's) or 3 (a sphere of radius ``radius`` in the periodic cube
+            [-0.5, 0.5]^3, ``resolution``^3 particles).
         config: base `Config` (default: `MHD_DEFAULTS` on the seed defaults, total energy
             equation);
             **config_changes: passed to ``Config.replace``.
 
     Returns: (particles, config).
     """
-    box = Box([-0.5, -0.5], [0.5, 0.5], periodic=True)
+    if ndim not in (2, 3):
+        raise ValueError(f"ndim: the blast wave is set up in 2 or 3 dimensions, got {ndim}")
+    box = Box([-0.5] * ndim, [0.5] * ndim, periodic=True)
     config = default_config(box, config, gamma=gamma, **config_changes)
     x = lattice(box, resolution)
     n = x.shape[0]
@@ -60,3 +65,30 @@ def blast_wave(
     B = np.zeros((n, 3))
     B[:, 0] = B0
     return make_particles(config, x, m, B=B, P=P)
+
+
+@register_problem(
+    "blast-wave-3d",
+    description="3D MHD blast wave: the 2D problem's states in a sphere, periodic cube",
+    t_end=0.02,
+    ndim=3,
+)
+def blast_wave_3d(
+    resolution: int = 48,
+    *,
+    radius: float = 0.1,
+    p_in: float = 1000.0,
+    p_out: float = 1.0,
+    rho0: float = 1.0,
+    B0: float = 10.0 / np.sqrt(4.0 * np.pi),
+    gamma: float = 1.4,
+    smoothing: float = 0.0,
+    config: Config | None = None,
+    **config_changes,
+):
+    """The 3D blast wave: `blast_wave` with ``ndim=3`` (``resolution``^3 particles, 48^3 =
+    110 592 by default; the default radius 0.1 holds about 500 of them at that resolution, as
+    the 2D radius 0.05 holds about 80 at 100^2)."""
+    return blast_wave(resolution, radius=radius, p_in=p_in, p_out=p_out, rho0=rho0, B0=B0,
+                      gamma=gamma, smoothing=smoothing, ndim=3, config=config,
+                      **config_changes)
