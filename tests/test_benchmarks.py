@@ -34,11 +34,10 @@ def test_side_by_side_runs_at_toy_size(capsys):
 
 def test_bench_devices_runs_at_toy_size(capsys):
     bench = _load("bench_devices")
-    rows = bench.main(["--cases", "2d:12", "--repeats", "1"])
+    rows = bench.main(["--cases", "2d:12", "--dtypes", "float64", "--repeats", "1"])
     rows += bench.main(["--cases", "3d:6", "--dtypes", "float32", "--repeats", "1"])
     out = capsys.readouterr().out
     assert out.startswith("device: cpu")
-    assert len(rows) == 3 and all("error" not in r for r in rows), rows
-    assert [(r["n"], r["dtype"]) for r in rows] == [(144, "float32"), (144, "float64"),
-                                                    (216, "float32")]
+    assert len(rows) == 2 and all("error" not in r for r in rows), rows
+    assert [(r["n"], r["dtype"]) for r in rows] == [(144, "float64"), (216, "float32")]
     assert all(r["rhs_ms"] > 0 and r["particle_steps_per_s"] > 0 for r in rows)

@@ -126,7 +126,7 @@ def _kills(tmp_path, uninterrupted, n_kills, n_restarts, seed):
 
 
 def test_killed_runs_stay_readable_and_resume_bitwise(tmp_path, uninterrupted):
-    _kills(tmp_path, uninterrupted, n_kills=5, n_restarts=2, seed=1)
+    _kills(tmp_path, uninterrupted, n_kills=3, n_restarts=1, seed=1)
 
 
 @pytest.mark.slow

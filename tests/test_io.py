@@ -147,3 +147,25 @@ def test_read_rejects_bad_files(tmp_path):
     bad.write_text("not hdf5")
     with pytest.raises(ValueError, match="not a readable HDF5"):
         io.read(bad)
+
+
+def test_progress_bar_on_a_terminal_and_lines_otherwise(state, monkeypatch):
+    import io as _stdio
+    import sys
+
+    class Terminal(_stdio.StringIO):
+        def isatty(self):
+            return True
+
+    p, cfg = state
+    screen = Terminal()
+    monkeypatch.setattr(sys, "stderr", screen)
+    lines = []
+    run(p, cfg, T_END, output_every=EVERY, log=lines.append, steps_per_chunk=4)
+    assert "100%" in screen.getvalue() and "particle-steps/s" in screen.getvalue()
+    assert not any(line.startswith("snapshot ") for line in lines)  # the bar replaces them
+    monkeypatch.setattr(sys, "stderr", _stdio.StringIO())  # not a terminal: a line each
+    lines = []
+    run(p, cfg, T_END, output_every=EVERY, log=lines.append, steps_per_chunk=4)
+    assert [line.split(":")[0] for line in lines if line.startswith("snapshot")] == [
+        "snapshot 1", "snapshot 2", "snapshot 3"]

@@ -3,6 +3,7 @@ and what they compute is sane."""
 
 from __future__ import annotations
 
+import pytest
 from conftest import cell_result, execute_notebook
 
 
@@ -38,9 +39,10 @@ def test_orszag_tang_notebook():
     assert 0.25 < result["rho_max"] < 0.7  # 32^2: 0.34 (128^2 grid solution: 0.4956)
 
 
+@pytest.mark.slow
 def test_sarracen_notebook():
-    import pytest
-
+    """The sarracen notebook end to end (its checks run in the default set as
+    tests/test_interop.py)."""
     pytest.importorskip("sarracen")
     result = _execute("sarracen")
     assert result["render_difference"] < 1e-6
