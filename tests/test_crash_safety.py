@@ -27,8 +27,9 @@ from jspmhd.simulation import resume, run
 
 # a small Brio-Wu run with many snapshots: most of its wall time is spent between writes,
 # but a kill lands inside a write often enough (100 parts and a consolidation)
-RUN = ["run", "brio-wu", "--resolution", "250", "--t-end", "0.06", "--output-every", "0.0005",
-       "--no-plot"]
+T_RUN, EVERY_RUN = 0.06, 0.0005
+RUN = ["run", "brio-wu", "--resolution", "250", "--t-end", str(T_RUN), "--output-every",
+       str(EVERY_RUN), "--no-plot"]
 _FIELDS = ("x", "v", "Brho", "energy", "h", "rho", "alpha", "alpha_B", "alpha_u")
 
 
@@ -62,13 +63,25 @@ def _printed(log: Path) -> int:
     return max(map(int, found)) if found else -1
 
 
-def _kill_and_check(path: Path, delay: float, reference: Path, restart: bool) -> str:
+def _kill_and_check(path: Path, when, reference: Path, restart: bool) -> str:
+    """Start a run and SIGKILL it ``when``: ("after", seconds) from the start, or ("line", k,
+    seconds) that long after the progress line of snapshot k appeared in its log."""
     log = path.with_suffix(".log")
     killed = False
     with open(log, "w") as err:
         proc = _cli([*RUN, "--out", str(path)], err)
+        start = time.perf_counter()
+        if when[0] == "after":
+            deadline = start + when[1]
+        else:
+            deadline = None
+            while proc.poll() is None and time.perf_counter() - start < 600:
+                if f"snapshot {when[1]}:" in log.read_text():
+                    deadline = time.perf_counter() + when[2]
+                    break
+                time.sleep(0.002)
         try:
-            proc.wait(timeout=delay)
+            proc.wait(timeout=max(0.0, (deadline or 0.0) - time.perf_counter()))
         except subprocess.TimeoutExpired:
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait()
@@ -106,23 +119,25 @@ def _kill_and_check(path: Path, delay: float, reference: Path, restart: bool) ->
 def _kills(tmp_path, uninterrupted, n_kills, n_restarts, seed):
     reference, wall, first = uninterrupted
     rng = np.random.default_rng(seed)
-    # one moment in the start-up, the others spread over the stepping and writing (and the
-    # end: the file written from the journal), each jittered
-    rest = n_kills - 1
-    slots = (np.arange(rest) + rng.uniform(0.0, 1.0, rest)) / rest
-    delays = np.concatenate([[rng.uniform(0.3, first)],
-                             first + slots * (1.02 * wall - first)])
+    n_lines = int(round(T_RUN / EVERY_RUN))
+    # one moment in the start-up; the others a random time (up to 50 ms, inside a part's
+    # write often enough) after the progress line of a random snapshot, the last one
+    # included (then the kill may land in the consolidation)
+    moments = [("after", float(rng.uniform(0.3, first)))]
+    for k in rng.integers(1, n_lines + 1, size=n_kills - 1):
+        moments.append(("line", int(k), float(rng.uniform(0.0, 0.05))))
+    if n_kills > 2:
+        moments[-1] = ("line", n_lines, float(rng.uniform(0.0, 0.3)))
     restart_at = set(1 + rng.choice(n_kills - 1, size=min(n_restarts, n_kills - 1),
                                     replace=False))
-    outcomes = [_kill_and_check(tmp_path / f"k{i}.h5", float(d), reference, i in restart_at)
-                for i, d in enumerate(delays)]
-    print(f"kills after {np.round(delays, 2).tolist()} s (run {wall:.1f} s, first snapshot "
-          f"line at {first:.1f} s): {outcomes}")
-    # the moments span the run: some kills land after snapshots were written, and their
-    # progress lines had reached the log file before the kill (flushed as printed)
-    printed = [int(o.split(", ")[-1].split()[0]) for o in outcomes
-               if o.startswith("killed") and "printed" in o]
-    assert printed and max(printed) >= 2, outcomes
+    outcomes = [_kill_and_check(tmp_path / f"k{i}.h5", when, reference, i in restart_at)
+                for i, when in enumerate(moments)]
+    print(f"kills at {moments} (run {wall:.1f} s, first snapshot line at {first:.1f} s): "
+          f"{outcomes}")
+    # the kills after a progress line found that snapshot (at least) on disk, i.e. the lines
+    # reach the log as they are printed and only once their snapshot is written
+    killed = [o for o, w in zip(outcomes, moments) if w[0] == "line" and o.startswith("killed")]
+    assert killed, outcomes
 
 
 def test_killed_runs_stay_readable_and_resume_bitwise(tmp_path, uninterrupted):
