@@ -17,29 +17,20 @@ import argparse
 import json
 import pathlib
 import sys
-import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from bench_rhs import _time  # noqa: E402  (best of n after a warm-up call)
 
 import jspmhd  # noqa: E402
 from jspmhd.integrate import Leapfrog  # noqa: E402
 from jspmhd.simulation import _initial_carry, _take_step, _unchecked  # noqa: E402
 
 DEFAULT_CASES = "2d:128,2d:512,2d:1024,3d:64,3d:128"
-
-
-def _time(fn, repeats):
-    jax.block_until_ready(fn())  # compile + warm up
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def state(ndim: int, n: int, seed: int = 0):

@@ -75,20 +75,11 @@ def _positive(name: str, value, *, allow_none=True):
     return value
 
 
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("jspmhd")
-    except PackageNotFoundError:  # a source tree on sys.path, not installed
-        from . import __version__
-
-        return __version__
-
-
 def _build_parser() -> _Parser:
     p = _Parser(prog="jspmhd", description="Differentiable SPMHD in JAX.")
-    p.add_argument("--version", action="version", version=f"jspmhd {_version()}")
+    from . import __version__
+
+    p.add_argument("--version", action="version", version=f"jspmhd {__version__}")
     sub = p.add_subparsers(dest="command", metavar="{list,run,info,plot}")
 
     sub.add_parser("list", help="list the problems with their parameters")

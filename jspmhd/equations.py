@@ -311,13 +311,13 @@ def _derivatives(particles: Particles, config: Config) -> Derivatives:
 _derivatives_jit = eqx.filter_jit(_derivatives)
 
 
-def _internal_energy_on_host(particles: Particles) -> np.ndarray:
-    """`internal_energy` at the cached density, in numpy (eager jax.numpy would compile each
-    operation)."""
-    energy = np.asarray(particles.energy)
-    if particles.energy_variable == "thermal":
+def internal_energy_on_host(energy, v, Brho, rho, energy_variable: str) -> np.ndarray:
+    """`internal_energy` in numpy, from the arrays (N,), (N, 3), (N, 3), (N,) (host work:
+    checks, IO; eager jax.numpy would compile each operation)."""
+    energy = np.asarray(energy)
+    if energy_variable == "thermal":
         return energy
-    v, Brho, rho = (np.asarray(a) for a in (particles.v, particles.Brho, particles.rho))
+    v, Brho, rho = np.asarray(v), np.asarray(Brho), np.asarray(rho)
     return energy - 0.5 * np.sum(v**2, axis=-1) - 0.5 * rho * np.sum(Brho**2, axis=-1)
 
 
@@ -342,10 +342,22 @@ def check_particles(particles: Particles, config: Config) -> None:
     for name in ("m", "h", "rho"):
         if np.any(np.asarray(getattr(particles, name)) <= 0):
             raise ValueError(f"{name}: must be positive everywhere")
-    u = _internal_energy_on_host(particles)
+    u = internal_energy_on_host(particles.energy, particles.v, particles.Brho, particles.rho,
+                                particles.energy_variable)
     if np.any(u < 0):
         raise ValueError(f"u: internal energy must be >= 0 (min {u.min():.3g})")
     config.box.check_support(config.kernel.support * float(np.max(np.asarray(particles.h))))
+
+
+def _with_neighbours(particles: Particles, config: Config) -> Config:
+    """``config`` with a neighbour capacity: sized here for an eager call, an error under a
+    trace (sizing is host work). Shared by `derivatives` and `jspmhd.simulate`."""
+    if config.neighbours is not None:
+        return config
+    if not is_concrete((particles, config)):
+        raise ValueError("config.neighbours: no neighbour capacity set; size it on the host "
+                         "with jspmhd.ensure_neighbours(particles, config)")
+    return ensure_neighbours(particles, config)
 
 
 def ensure_neighbours(particles: Particles, config: Config, **kwargs) -> Config:
@@ -371,13 +383,8 @@ def derivatives(particles: Particles, config: Config) -> Derivatives:
         program raise it (``eqx.error_if``) and ``"off"`` leaves ``result.overflow`` to the
         caller. A smoothing length that does not converge is an error in the same way.
     """
-    concrete = is_concrete((particles, config))
-    if config.neighbours is None:
-        if not concrete:
-            raise ValueError("config.neighbours: no neighbour capacity set; size it on the host "
-                             "with jspmhd.ensure_neighbours(particles, config)")
-        config = ensure_neighbours(particles, config)
-    if concrete:
+    config = _with_neighbours(particles, config)
+    if is_concrete((particles, config)):
         check_particles(particles, config)
     result = _derivatives_jit(particles, config)
     return checked(result, config, [(result.overflow, OVERFLOW)], where="derivatives")

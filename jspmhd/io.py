@@ -45,6 +45,7 @@ import numpy as np
 
 from ._config import Config
 from ._state import Box, Particles, astype
+from .equations import internal_energy_on_host
 
 __all__ = [
     "RunData",
@@ -241,7 +242,8 @@ class Writer:
         # host copies now (the device arrays may be donated or overwritten by later steps)
         data = {name: np.asarray(getattr(particles, name)) for name in _STATE}
         data.update(B=data["Brho"] * data["rho"][:, None],
-                    u=_internal_energy(data, particles.energy_variable),
+                    u=internal_energy_on_host(data["energy"], data["v"], data["Brho"],
+                                              data["rho"], particles.energy_variable),
                     P=np.asarray(particles.pressure))
         if div_B is not None:
             data["divB"] = np.asarray(div_B)
@@ -398,13 +400,6 @@ def _atomic_h5(target: Path, fill, fsync: bool) -> None:
 def _write_part(target: Path, fill, fsync: bool) -> None:
     """One snapshot part (`_atomic_h5`; a seam for tests that simulate a full disk)."""
     _atomic_h5(target, fill, fsync)
-
-
-def _internal_energy(data: dict, energy_variable: str) -> np.ndarray:
-    if energy_variable == "thermal":
-        return data["energy"]
-    return (data["energy"] - 0.5 * np.sum(data["v"] ** 2, axis=-1)
-            - 0.5 * data["rho"] * np.sum(data["Brho"] ** 2, axis=-1))
 
 
 class _Source:

@@ -65,7 +65,7 @@ from ._config import Config
 from ._diagnostics import diagnostics_from
 from ._state import Particles, astype
 from .density import unconverged as _unconverged
-from .equations import _UNCONVERGED, check_particles, ensure_neighbours
+from .equations import _UNCONVERGED, _with_neighbours, check_particles
 from .integrate import AbstractIntegrator, Rates, get_integrator
 
 __all__ = ["SimulationResult", "simulate", "run", "resume", "output_grid"]
@@ -276,12 +276,7 @@ def _simulate_jit(integrator, particles, config, t0, times, n_steps, max_steps, 
 
 
 def _prepare(particles: Particles, config: Config) -> Config:
-    concrete = is_concrete((particles, config))
-    if config.neighbours is None:
-        if not concrete:
-            raise ValueError("config.neighbours: no neighbour capacity set; size it on the "
-                             "host with jspmhd.ensure_neighbours(particles, config)")
-        config = ensure_neighbours(particles, config)
+    config = _with_neighbours(particles, config)
     if particles.energy_variable != config.energy_variable:
         raise ValueError(
             f"energy_variable: the particles hold {particles.energy_variable!r} energy but "
