@@ -107,11 +107,18 @@ def solve_smoothing_length(kernel: AbstractKernel, ndim: int, tolerance: float,
         h_upper: largest h the neighbour list is valid for (N,); steps are clamped to it.
 
     Returns:
-        (h (N,), info (3,)): info = (iterations, max relative change of the last step,
+        (h (N,), info (3,)): info = (iterations, bound on the max relative error of h left
+        after the last step (its change, or _QUADRATIC change^2 where Newton converges
+        quadratically),
         1.0 if some h sits at ``h_upper`` (the list must be rebuilt) else 0.0).
     """
     return _solve(kernel, ndim, tolerance, max_iterations, _rows(r, m_b), m, hfact, h0,
                   h_upper)
+
+
+# the convergence-rate bound of the stopping rule in `_solve` (measured ~1.5 on shocked
+# Orszag-Tang states; a step that does not shrink that fast is not taken as quadratic)
+_QUADRATIC = 10.0
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3))
@@ -128,17 +135,23 @@ def _solve(kernel, ndim, tolerance, max_iterations, rows, m, hfact, h0, h_upper)
         return h_new
 
     def cond(state):
-        _, it, change = state
-        return (it < max_iterations) & (change > tolerance)
+        _, _, it, error = state
+        return (it < max_iterations) & (error > tolerance)
 
     def body(state):
-        h, it, _ = state
+        h, previous, it, _ = state
         h_new = step(h)
-        change = jnp.max(jnp.abs(h_new - h) / h).astype(h.dtype)
-        return h_new, it + 1, change
+        change = jnp.abs(h_new - h) / h
+        # Newton converges quadratically: where this step's change is at most
+        # _QUADRATIC times the square of the last one, the error left after it is at most
+        # _QUADRATIC change^2 (no confirming iteration needed); elsewhere it is bounded by the
+        # change itself, as for any contracting iteration
+        quadratic = change <= _QUADRATIC * previous**2
+        error = jnp.max(jnp.where(quadratic, _QUADRATIC * change**2, change)).astype(h.dtype)
+        return h_new, change, it + 1, error
 
-    init = (h0, jnp.asarray(0), jnp.asarray(jnp.inf, dtype=h0.dtype))
-    h, it, change = jax.lax.while_loop(cond, body, init)
+    init = (h0, jnp.zeros_like(h0), jnp.asarray(0), jnp.asarray(jnp.inf, dtype=h0.dtype))
+    h, _, it, change = jax.lax.while_loop(cond, body, init)
     at_upper = jnp.any(h >= h_upper * (1.0 - 1e-12))
     info = jnp.stack(
         [it.astype(h.dtype), change.astype(h.dtype), at_upper.astype(h.dtype)]

@@ -57,7 +57,8 @@ class Derivatives(eqx.Module):
         dt: largest stable time step (scalar) over the non-fixed particles.
         neighbours: the `NeighbourList` used.
         overflow: scalar bool; True means the neighbour list was truncated (results invalid).
-        density_info: (iterations, last relative change, at-upper flag) of the h solve.
+        density_info: (iterations, bound on the relative error of h left, at-upper flag) of
+            the h solve (`jspmhd.density.solve_smoothing_length`).
     """
 
     dvdt: Array

@@ -40,6 +40,7 @@ __all__ = [
     "evaluate",
     "get_integrator",
     "kick",
+    "predict_smoothing_length",
     "with_cache",
 ]
 
@@ -54,6 +55,10 @@ class Rates(eqx.Module):
         dalphadt, dalphaBdt, dalphaudt: switch rates (N,).
         dt: the largest stable time step from that evaluation (scalar),
             min(C_cour h / v_sig, C_force sqrt(h / |a|)).
+        dlnrhodt: (d rho/dt) / rho (N,), which gives dh/dt = -(h / ndim) dlnrho/dt at
+            constant h rho^(1/ndim): only the first guess of the next h solve uses it (the
+            solved h does not depend on the guess beyond the solve's tolerance; zero gives
+            the previous h as the guess).
     """
 
     dvdt: Array
@@ -63,6 +68,7 @@ class Rates(eqx.Module):
     dalphaBdt: Array
     dalphaudt: Array
     dt: Array
+    dlnrhodt: Array
 
     @classmethod
     def from_derivatives(cls, deriv: Derivatives) -> Rates:
@@ -70,7 +76,7 @@ class Rates(eqx.Module):
         return cls(
             dvdt=deriv.dvdt, dBrhodt=deriv.dBrhodt, denergydt=deriv.denergydt,
             dalphadt=deriv.dalphadt, dalphaBdt=deriv.dalphaBdt, dalphaudt=deriv.dalphaudt,
-            dt=deriv.dt,
+            dt=deriv.dt, dlnrhodt=deriv.drhodt / deriv.rho,
         )
 
 
@@ -85,6 +91,14 @@ def kick(particles: Particles, rates: Rates, dt) -> Particles:
         alpha_B=particles.alpha_B + dt * rates.dalphaBdt,
         alpha_u=particles.alpha_u + dt * rates.dalphaudt,
     )
+
+
+def predict_smoothing_length(particles: Particles, rates: Rates, dt) -> Particles:
+    """``h`` advanced by ``dt`` along dh/dt = -(h / ndim) dlnrho/dt (h rho^(1/ndim) constant,
+    exact in exp form), as the first guess of the next h solve: one Newton iteration fewer
+    than starting from the previous h, the solved h is the same to the solve's tolerance."""
+    return dataclasses.replace(
+        particles, h=particles.h * jnp.exp(-dt * rates.dlnrhodt / particles.ndim))
 
 
 def drift(particles: Particles, velocity: Array, dt, config: Config) -> Particles:
@@ -177,7 +191,7 @@ class Leapfrog(AbstractIntegrator):
     def step(self, particles, rates, dt, config):
         half = kick(particles, rates, 0.5 * dt)
         half = drift(half, half.v, dt, config)
-        predicted = kick(half, rates, 0.5 * dt)
+        predicted = predict_smoothing_length(kick(half, rates, 0.5 * dt), rates, dt)
         deriv = evaluate(predicted, config)
         new_rates = Rates.from_derivatives(deriv)
         new = kick(half, new_rates, 0.5 * dt)
@@ -203,7 +217,8 @@ class PredictorCorrector(AbstractIntegrator):
 
     def step(self, particles, rates, dt, config):
         mid = drift(kick(particles, rates, 0.5 * dt), particles.v, 0.5 * dt, config)
-        deriv = evaluate(mid, config)
+        # the cached h is the previous mid-point's, a full dt before this one
+        deriv = evaluate(predict_smoothing_length(mid, rates, dt), config)
         new_rates = Rates.from_derivatives(deriv)
         new = drift(kick(particles, new_rates, dt), mid.v, dt, config)
         return with_cache(new, deriv, config), new_rates, deriv

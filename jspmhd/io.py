@@ -8,8 +8,8 @@ Layout of a run file::
     /snapshots/000000      attrs: time, step, neighbours (JSON capacity)
         x (N, ndim), v (N, 3), B (N, 3), m, rho, u, P, h, divB (N,)
         Brho (N, 3), energy, alpha, alpha_B, alpha_u (N,), fixed (N,) bool   (restart)
-        rates/ dvdt (N, 3), dBrhodt (N, 3), denergydt, dalphadt, dalphaBdt, dalphaudt (N,),
-               dt ()                                      (the carried derivative: restart)
+        rates/ dvdt (N, 3), dBrhodt (N, 3), denergydt, dalphadt, dalphaBdt, dalphaudt,
+               dlnrhodt (N,), dt ()                       (the carried derivative: restart)
     /diagnostics           one resizable dataset per time series (time, step, dt, dt_max,
                            energies, momentum (n, 3), ...)
 
@@ -64,7 +64,8 @@ __all__ = [
 # through the journal (readers of 2 read 1)
 SCHEMA_VERSION = 2
 
-_RATES = ("dvdt", "dBrhodt", "denergydt", "dalphadt", "dalphaBdt", "dalphaudt")
+_RATES = ("dvdt", "dBrhodt", "denergydt", "dalphadt", "dalphaBdt", "dalphaudt",
+          "dlnrhodt")
 _STATE = ("x", "v", "m", "Brho", "energy", "h", "rho", "alpha", "alpha_B", "alpha_u", "fixed")
 
 
@@ -700,7 +701,10 @@ def load_restart(path, index: int = -1) -> dict[str, Any]:
     s = read_snapshot(path, i)
     if "rates" not in s:
         raise ValueError(f"{path}: snapshot {i} has no stored rates; cannot restart from it")
-    rates = Rates(**{k: jnp.asarray(s["rates"][k]) for k in (*_RATES, "dt")})
+    stored = dict(s["rates"])
+    # files before dlnrhodt was stored: zero, i.e. the previous h as the solve's first guess
+    stored.setdefault("dlnrhodt", np.zeros(len(s["m"])))
+    rates = Rates(**{k: jnp.asarray(stored[k]) for k in (*_RATES, "dt")})
     return dict(
         particles=_particles(s, data.attrs.get("energy_variable", "total")),
         config=data.make_config(i), rates=rates, time=s["time"], step=s["step"],

@@ -1,5 +1,7 @@
 """Density summation, the h solve and its implicit derivatives."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,6 +11,7 @@ from conftest import random_state
 import jspmhd
 from jspmhd._pairs import gather, pair_geometry
 from jspmhd.density import density
+from jspmhd.integrate import Leapfrog, drift, kick, predict_smoothing_length
 
 
 @pytest.mark.parametrize("ndim,n1", [(1, 50), (2, 20), (3, 8)])
@@ -110,3 +113,28 @@ def test_float32_state_converges_with_a_dtype_tolerance():
     np.testing.assert_allclose(np.asarray(d32.h), np.asarray(d64.h), rtol=3e-5)
     np.testing.assert_allclose(np.asarray(d32.dvdt), np.asarray(d64.dvdt), rtol=0,
                                atol=1e-4 * float(jnp.max(jnp.abs(d64.dvdt))))
+
+
+
+def test_stopping_rule_bounds_the_error_left():
+    """The solve stops when Newton's quadratic convergence bounds the error left below the
+    tolerance: its h equals a solve run to round-off within the bound it reports, from a
+    first guess 2% off, from the previous h and from the leapfrog's predicted guess; and the
+    predicted guess needs fewer iterations than the previous h."""
+    p, cfg = jspmhd.problems.orszag_tang(resolution=24)
+    state = jspmhd.simulate(p, cfg, 0.05, n_steps=10).particles
+    state, rates, _ = Leapfrog().init(state, cfg)
+    dt = rates.dt
+    moved = drift(kick(state, rates, 0.5 * dt), state.v, dt, cfg)
+    predicted = predict_smoothing_length(moved, rates, dt).h
+    strict = cfg.replace(density_tolerance=1e-15, max_density_iterations=30)
+    exact = jspmhd.derivatives(moved, strict).h
+    iterations = []
+    for guess in (moved.h * 1.02, moved.h, predicted):
+        d = jspmhd.derivatives(dataclasses.replace(moved, h=guess), cfg)
+        bound = float(d.density_info[1])
+        assert bound <= 1e-8
+        err = float(jnp.max(jnp.abs(d.h / exact - 1)))
+        assert err <= max(bound, 1e-14), (err, bound)
+        iterations.append(int(d.density_info[0]))
+    assert iterations[2] < iterations[1]
