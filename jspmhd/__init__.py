@@ -22,6 +22,14 @@ if "ynn_fusion" not in os.environ.get("XLA_FLAGS", "") and os.environ.get(
     ).strip()
 
 
+def _accelerator_plugin_installed() -> bool:
+    """Whether a JAX GPU/TPU plugin is installed (without starting a backend)."""
+    import importlib.util
+
+    return any(importlib.util.find_spec(name) is not None
+               for name in ("jax_plugins", "jax_cuda12_plugin", "jax_cuda13_plugin", "libtpu"))
+
+
 def _float64_by_default() -> bool:
     """float64 on CPU; float32 on accelerators (GPUs run float64 at a fraction of the speed),
     unless ``JSPMHD_FLOAT32=1`` or ``JSPMHD_FLOAT64=1`` says otherwise."""
@@ -32,6 +40,10 @@ def _float64_by_default() -> bool:
     platforms = os.environ.get("JAX_PLATFORMS", "") or str(jax.config.jax_platforms or "")
     if platforms.split(",")[0].strip().lower() == "cpu":
         return True
+    if not _accelerator_plugin_installed():  # CPU only (the backend is not started, so that
+        return True                          # jax.distributed.initialize may still run)
+    if os.environ.get("JAX_COORDINATOR_ADDRESS"):  # a multi-process accelerator job: the
+        return False                               # backend must wait for initialize
     try:
         return jax.default_backend() == "cpu"
     except RuntimeError:  # no backend at all: let JAX report it at first use
@@ -91,7 +103,8 @@ __version__ = "0.1.0"
 _SUBMODULES = (
     "cli", "density", "dissipation", "energy", "eos", "equations", "exact", "gradients",
     "induction", "integrate", "io", "kernels", "lagrangian", "momentum", "neighbours",
-    "interop", "plotting", "problems", "render", "setup", "simulation", "switches", "tensile",
+    "interop", "plotting", "problems", "render", "setup", "sharding", "simulation", "switches",
+    "tensile",
     "tune",
     "validation",
 )

@@ -100,6 +100,12 @@ def _build_parser() -> _Parser:
     r.add_argument("--dtype", default=None,
                    help="float64 (the default on CPU) or float32 (the default on GPUs); the "
                         "h-solve tolerance follows the dtype")
+    r.add_argument("--devices", type=int, default=None, metavar="N",
+                   help="shard the particles over N devices (default: one device)")
+    r.add_argument("--distributed", action="store_true",
+                   help="join a multi-process run (jax.distributed.initialize; coordinator, "
+                        "process count and id from JAX_COORDINATOR_ADDRESS, "
+                        "JAX_NUM_PROCESSES, JAX_PROCESS_ID or SLURM)")
     r.add_argument("--no-plot", action="store_true", help="do not write a PNG")
     r.add_argument("--quiet", action="store_true", help="no progress output")
 
@@ -160,6 +166,12 @@ def _precision(dtype: str):
 def _cmd_run(args) -> int:
     if args.dtype not in (None, "float32", "float64"):
         raise UsageError(f"--dtype: unknown {args.dtype!r}; allowed: float32, float64")
+    if args.devices is not None and args.devices < 1:
+        raise UsageError(f"--devices: must be a positive integer, got {args.devices}")
+    if args.distributed:  # before anything starts a JAX backend
+        from .sharding import initialize
+
+        initialize()
     from . import default_dtype
 
     args.dtype_given = args.dtype is not None
@@ -170,6 +182,16 @@ def _cmd_run(args) -> int:
         dtype = _io.read(args.restart, snapshots=False).attrs.get("dtype", "float64")
     with _precision(dtype):
         return _run_command(args)
+
+
+def _devices(args):
+    """The ``devices`` argument of `jspmhd.run`: --devices N, or every device of a
+    multi-process run, or None (one device)."""
+    if args.devices is not None:
+        return args.devices
+    import jax
+
+    return None if jax.process_count() == 1 else len(jax.devices())
 
 
 def _run_command(args) -> int:
@@ -196,7 +218,7 @@ def _run_command(args) -> int:
         log(f"restarting {args.restart} from t = {info.times[-1]:.6g}"
             + (f", writing {out}" if out != args.restart else ""))
         resume(args.restart, t_end, out=out if out != args.restart else None,
-               log=log, progress=not args.quiet)
+               log=log, progress=not args.quiet, devices=_devices(args))
     else:
         if not args.problem:
             raise UsageError("run: a PROBLEM is required (see `jspmhd list`) unless "
@@ -249,7 +271,11 @@ def _run_command(args) -> int:
         log(f"{particles.n} particles, {config.ndim}D, t_end = {t_end:g}, snapshots every "
             f"{every:g}, writing {out}")
         run(particles, config, t_end, output_every=every, out=out, problem=spec.name,
-            metadata=metadata, log=log, progress=not args.quiet)
+            metadata=metadata, log=log, progress=not args.quiet, devices=_devices(args))
+    import jax
+
+    if jax.process_index() != 0:  # process 0 wrote the file and reports
+        return 0
     print(f"wrote {out}")
     if not args.no_plot:
         from .plotting import plot_snapshot

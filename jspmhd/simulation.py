@@ -518,7 +518,8 @@ class _Compiled:
         leaves, treedef = jax.tree.flatten(dynamic)
         static_leaves, static_def = jax.tree.flatten(static)
         key = (name, treedef, static_def, tuple(static_leaves),
-               tuple((a.shape, a.dtype, getattr(a, "weak_type", False)) for a in leaves))
+               tuple((a.shape, a.dtype, getattr(a, "weak_type", False),
+                      getattr(a, "sharding", None)) for a in leaves))
         compiled = self.cache.get(key)
         if compiled is None:
             start = _time.perf_counter()
@@ -571,7 +572,11 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
     (never smaller than before). Returns (config, new capacity)."""
     cap = config.neighbours
     box = config.box
-    p = carry.particles
+    p, fallback = carry.particles, fallback
+    if jax.process_count() > 1:  # every process sizes the buffers from the whole state
+        from .sharding import to_host
+
+        p, fallback = to_host((p, fallback))
     if not (np.all(np.isfinite(np.asarray(p.x))) and np.all(np.isfinite(np.asarray(p.h)))):
         p = fallback
     x, h = jnp.asarray(p.x), jnp.asarray(p.h)
@@ -659,7 +664,14 @@ def _print_flushed(msg: str) -> None:
 def _write(writer, carry: _Carry, config: Config, rows: dict, on_written=None) -> None:
     """The snapshot of ``carry`` and the diagnostics rows since the last one (written in the
     writer's background thread; a failed write is raised as one OSError that says what the
-    output still holds)."""
+    output still holds). With several processes every one calls it (the shards are gathered)
+    and only process 0, the one with a ``writer``, writes."""
+    if jax.process_count() > 1:
+        from .sharding import to_host
+
+        carry = to_host(carry)
+    if writer is None:
+        return
     writer.write_snapshot(carry.particles, time=float(carry.t), step=int(carry.step),
                           config=config, div_B=carry.div_B, rates=carry.rates,
                           rows=rows or None, on_written=on_written)
@@ -681,6 +693,7 @@ def run(
     capacity_multiplier: float = 1.5,
     callback: Callable | None = None,
     metadata: dict | None = None,
+    devices=None,
     _restart: dict | None = None,
 ) -> tuple[Particles, dict[str, np.ndarray]]:
     """Run a simulation on the host: chunked `simulate` with IO, progress and overflow handling.
@@ -712,6 +725,10 @@ def run(
             (index 0 is the initial state).
         metadata: extra JSON-serialisable root attributes of the file (e.g. the problem
             parameters).
+        devices: run on several devices: a count, a sequence of devices or a one-axis mesh
+            (`jspmhd.sharding.particle_mesh`); the particle axis is sharded over them (N must
+            split evenly) and the result equals the single-device run to round-off. None
+            (default): the arrays stay where they are (one device, or the user's sharding).
 
     Returns:
         (final particles, diagnostics time series: dict of numpy arrays, one row per step plus
@@ -724,6 +741,12 @@ def run(
     integrator = get_integrator(integrator)
     config = _prepare(particles, config)
     check_particles(particles, config)
+    if devices is not None:
+        from .sharding import shard_particles
+
+        particles = shard_particles(particles, devices)
+    if jax.process_index() != 0:  # process 0 reports for all
+        log, progress = None, False
     dtype = particles.x.dtype
     steps_per_chunk = int(steps_per_chunk)
     if steps_per_chunk < 1:
@@ -749,8 +772,9 @@ def run(
 
     writer = None
     series: list[dict] = list(restart.get("series", []))
+    gather = out is not None and jax.process_count() > 1  # every process joins the gathers
     try:
-        if out is not None:
+        if out is not None and jax.process_index() == 0:
             attrs = dict(metadata or {})
             attrs.update(t_end=float(t_end), integrator=integrator.name,
                          output_every=output_every,
@@ -762,6 +786,10 @@ def run(
             carry = _restart_carry(integrator, particles, config, restart["rates"],
                                    jnp.asarray(t_start, dtype), restart["step"],
                                    restart["div_B"])
+            if devices is not None:
+                from .sharding import shard_particles
+
+                carry = shard_particles(carry, devices, n=n)
             index = int(restart["index"])
         else:
             for attempt in range(10):
@@ -779,7 +807,7 @@ def run(
                 raise RuntimeError("neighbours: could not size the neighbour list")
             index = 0
             series.append(_single_row(carry.row))
-            if writer is not None:
+            if writer is not None or gather:
                 _write(writer, carry, config, series[-1])
             if callback is not None:
                 callback(0, carry.particles, 0.0)
@@ -826,7 +854,7 @@ def run(
             index += 1
             chunk_rows = _concat(new_rows)
             series.append(chunk_rows)
-            if writer is not None:
+            if writer is not None or gather:
                 # the progress line once the snapshot is on disk (a killed run holds every
                 # snapshot whose line was printed)
                 line = functools.partial(bar.snapshot, index, float(carry.t), int(carry.step))

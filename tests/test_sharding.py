@@ -1,0 +1,110 @@
+"""Runs sharded over several devices and processes equal the single-device run.
+
+The device count of a process is fixed when JAX starts, so the sharded runs go in fresh
+processes (`tests/_sharded_check.py`) with ``--xla_force_host_platform_device_count`` (CPU
+devices standing in for GPUs) or started as the processes of a ``jax.distributed`` job.
+"""
+
+import json
+import os
+import pathlib
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import jspmhd
+from jspmhd import io
+
+CHECK = pathlib.Path(__file__).with_name("_sharded_check.py")
+ROOT = CHECK.parents[1]
+FIELDS = ("x", "v", "Brho", "energy", "h", "rho", "alpha", "alpha_B", "alpha_u")
+
+
+def _env(devices: int, **extra) -> dict:
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "")
+                        + f" --xla_force_host_platform_device_count={devices}").strip()
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    env.update(extra)
+    return env
+
+
+def _check(mode: str, outdir, devices: int, *args) -> dict:
+    proc = subprocess.run([sys.executable, str(CHECK), mode, str(outdir), *map(str, args)],
+                          env=_env(devices), capture_output=True, text=True, timeout=1800)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_mesh_arguments_are_checked():
+    with pytest.raises(ValueError, match="devices: must be between 1 and"):
+        jspmhd.sharding.particle_mesh(10_000)
+    with pytest.raises(ValueError, match="devices: an empty sequence"):
+        jspmhd.sharding.particle_mesh([])
+
+
+def test_four_devices_equal_one_device_and_gradients_agree(tmp_path):
+    """Two steps of `simulate` on 4 CPU devices equal one device to round-off in every field,
+    the state stays sharded, and the gradient of a loss through the run (w.r.t. the tensile
+    eps) is the single-device one; an uneven split is refused with a clear error."""
+    report = _check("quick", tmp_path, 4, 16)
+    assert report["devices"] == 4
+    assert "'particles'" in report["sharded"] and "P('particles'" in report["sharded"]
+    for field, err in report["fields"].items():
+        assert err <= 1e-12, (field, err)
+    g1, g4 = report["grad"]
+    assert g1 != 0 and abs(g4 - g1) <= 1e-12 * abs(g1)
+    assert abs(report["loss"][1] - report["loss"][0]) <= 1e-12 * abs(report["loss"][0])
+    assert report["uneven"].startswith("devices: 255 particles do not split evenly over 4")
+
+
+@pytest.mark.slow
+def test_sharded_orszag_tang_run_restart_and_conservation(tmp_path):
+    """The issue's check: Orszag-Tang 64^2 to t = 0.1 on 4 devices equals the 1-device run to
+    <= 1e-12 relative in every field, with the same steps, energy series and momentum; the
+    sharded run's file restarts on the devices and reproduces its end."""
+    report = _check("devices", tmp_path, 4, 64, 0.1)
+    for field, err in report["fields"].items():
+        assert err <= 1e-12, (field, err)
+    assert report["steps"][0] == report["steps"][1]
+    assert report["energy_series"] <= 1e-12
+    e1, e4 = report["energy_change"]
+    assert abs(e4 - e1) <= 1e-9 * max(e1, 1e-300)
+    assert max(report["momentum"]) < 1e-12
+    for field, err in report["restart"].items():
+        assert err <= 1e-12, (field, err)
+    assert io.read(tmp_path / "run4.h5").times[-1] == pytest.approx(0.1)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_agree_with_one(tmp_path):
+    """A 2-process jax.distributed run (CPU collectives over gloo, one device each) writes one
+    file from process 0 whose snapshots equal a single-process run of the same problem."""
+    port = _free_port()
+    procs = [subprocess.Popen(
+        [sys.executable, str(CHECK), "process", str(tmp_path), "16", "0.004"],
+        env=_env(1, JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
+                 JAX_PROCESS_ID=str(i)),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    for proc in procs:
+        _, err = proc.communicate(timeout=1800)
+        assert proc.returncode == 0, err[-3000:]
+    p, c = jspmhd.problems.orszag_tang(resolution=16)
+    jspmhd.run(p, c, 0.004, output_every=0.002, out=tmp_path / "single.h5", progress=False,
+               log=None)
+    multi, single = io.read(tmp_path / "multi.h5"), io.read(tmp_path / "single.h5")
+    assert len(multi.snapshots) == len(single.snapshots) == 3
+    for a, b in zip(multi.snapshots, single.snapshots):
+        for field in ("x", "v", "B", "rho", "h", "u"):
+            scale = max(float(np.max(np.abs(b[field]))), 1e-300)
+            assert float(np.max(np.abs(a[field] - b[field]))) <= 1e-12 * scale, field
+    np.testing.assert_allclose(multi.diagnostics["total_energy"],
+                               single.diagnostics["total_energy"], rtol=1e-12)
