@@ -1,4 +1,5 @@
-"""Exact solutions: coplanar MHD Riemann problems (jspmhd.exact.mhd_riemann) and linear waves."""
+"""Exact solutions: MHD Riemann problems (jspmhd.exact.mhd_riemann; coplanar and non-coplanar)
+and linear waves."""
 
 from __future__ import annotations
 
@@ -311,9 +312,6 @@ def test_perpendicular_field():
         ({"rho": 1, "P": 1, "Bx": 0.5}, {"rho": 1, "P": 1}, {"Bx": 0.6}, "Bx"),
         ({"rho": -1, "P": 1}, {"rho": 1, "P": 1}, {"Bx": 0.5}, "rho"),
         ({"rho": 1, "P": 1}, {"rho": 1, "P": 0.0}, {"Bx": 0.5}, "pressure P"),
-        ({"rho": 1, "P": 1, "By": 1}, {"rho": 1, "P": 1, "Bz": 1}, {"Bx": 0.5}, "coplanar"),
-        ({"rho": 1, "P": 1, "By": 1, "vz": 1}, {"rho": 1, "P": 1, "By": 1}, {"Bx": 0.5},
-         "coplanar"),
         ({"rho": 1, "P": 1, "Bq": 1}, {"rho": 1, "P": 1}, {"Bx": 0.5}, "Bq"),
         ((1, 1, 0), (1, 1, 0), {"Bx": 0.5}, "rho, P, vx"),
     ],
@@ -335,9 +333,10 @@ def test_negative_time_raises():
     [
         ({"rho": 1, "P": 1, "By": 0.7}, {"rho": 0.3, "P": 0.2}, 0.7),  # switch-on/off
         ({"rho": 1, "P": 1}, {"rho": 1, "P": 1, "vy": 1.0}, 0.7),  # switch-on from Bt = 0
+        ({"rho": 1, "P": 1}, {"rho": 1, "P": 1, "Bz": 0.5, "vy": 0.3}, 0.7),  # 3D switch-on
         ({"rho": 1, "P": 1, "By": 1}, {"rho": 0.8, "P": 0.8, "By": -1}, 0.75),  # continuum
     ],
-    ids=["bt_zero_one_side", "bt_zero_shear", "weak_brio_wu"],
+    ids=["bt_zero_one_side", "bt_zero_shear", "bt_zero_one_side_3d", "weak_brio_wu"],
 )
 def test_unsupported_raise_not_implemented(left, right, Bx):
     with pytest.raises(NotImplementedError, match="mhd_riemann"):
@@ -441,3 +440,136 @@ def test_entropy_wave_is_advected():
     np.testing.assert_allclose(q["P"], 0.6)
     with pytest.raises(ValueError, match="kind"):
         linear_wave_eigenvector("sound", **ATHENA)
+
+
+# --- non-coplanar problems: the regular seven-wave solution --------------------------------------
+
+_C = 1.0 / np.sqrt(4.0 * np.pi)
+RJ2A = {  # Ryu & Jones (1995) test 2a, B in units mu0 = 1
+    "left": {"rho": 1.08, "P": 0.95, "vx": 1.2, "vy": 0.01, "vz": 0.5, "By": 3.6 * _C,
+             "Bz": 2.0 * _C},
+    "right": {"rho": 1.0, "P": 1.0, "By": 4.0 * _C, "Bz": 2.0 * _C},
+    "gamma": 5.0 / 3.0,
+    "Bx": 2.0 * _C,
+}
+# tangential fields at 90 degrees, rarefactions on both sides of a left-moving contact
+TWISTED = {
+    "left": {"rho": 1.0, "P": 1.0, "By": 1.0},
+    "right": {"rho": 0.2, "P": 0.1, "vz": 0.3, "Bz": 1.0},
+    "gamma": 5.0 / 3.0,
+    "Bx": 0.7,
+}
+# parallel fields, tangential velocity out of their plane: rotations on both sides
+SHEARED = {"left": {"rho": 1.0, "P": 1.0, "By": 1.0, "vz": 1.0},
+           "right": {"rho": 1.0, "P": 1.0, "By": 1.0}, "gamma": 5.0 / 3.0, "Bx": 0.5}
+NONCOPLANAR = [RJ2A, TWISTED, SHEARED]
+NONCOPLANAR_IDS = ["rj2a", "twisted", "sheared"]
+
+
+def test_ryu_jones_2a_structure_and_published_densities():
+    ref = json.loads((DATA / "ryujones_2a.json").read_text())
+    st = structure(RJ2A)
+    assert [w["kind"] for w in st["waves"]] == ref["wave_kinds"]
+    speeds = [w["speeds"][0] for w in st["waves"]]
+    assert np.all(np.diff(speeds) > 0.1)
+    rho = [s["rho"] for s in st["states"]]
+    # plateaus: L | 1 | 2 (= 1 across rotL) | 3 | 4 | 5 | 6 (= 5 across rotR) | R
+    assert rho[1] == pytest.approx(rho[2], abs=1e-14)
+    assert rho[5] == pytest.approx(rho[6], abs=1e-14)
+    np.testing.assert_allclose([rho[1], rho[3], rho[4], rho[5]],
+                               ref["plateau_density_4_digits"], rtol=0, atol=5e-5)
+
+
+@pytest.mark.parametrize("problem", NONCOPLANAR, ids=NONCOPLANAR_IDS)
+def test_noncoplanar_jump_conditions(problem):
+    """Every discontinuity satisfies the Rankine-Hugoniot conditions of the conservation laws;
+    the rotational ones keep rho, P, vx and |Bt|, move at vx -+ cA and obey the Walen relation
+    [v_t] = +- sign(Bx) [B_t]/sqrt(rho); the contact joins vx, vy, vz, P, By, Bz."""
+    gamma, bx = problem["gamma"], problem["Bx"]
+    st = structure(problem)
+    states, rotations = st["states"], 0
+    for w in st["waves"]:
+        a, b = states[w["left_state"]], states[w["right_state"]]
+        lo, hi = w["speeds"]
+        if lo == hi:
+            jump = flux(b, gamma) - flux(a, gamma) - lo * (conserved(b, gamma)
+                                                           - conserved(a, gamma))
+            assert np.max(np.abs(jump)) < 1e-10, w["name"]
+        if w["kind"] == "rotational":
+            rotations += 1
+            for q in ("rho", "P", "vx"):
+                assert b[q] == pytest.approx(a[q], rel=1e-14, abs=1e-14), (w["name"], q)
+            assert np.hypot(b["By"], b["Bz"]) == pytest.approx(np.hypot(a["By"], a["Bz"]),
+                                                               rel=1e-13)
+            s = -1.0 if w["side"] == "L" else 1.0
+            assert lo == pytest.approx(a["vx"] + s * abs(bx) / np.sqrt(a["rho"]), rel=1e-14)
+            for v, B in (("vy", "By"), ("vz", "Bz")):
+                walen = -s * np.sign(bx) * (b[B] - a[B]) / np.sqrt(a["rho"])
+                assert b[v] - a[v] == pytest.approx(walen, abs=1e-13), (w["name"], v)
+            assert 0.0 < abs(w["angle"]) <= np.pi
+        if w["kind"] == "contact":
+            for q in ("vx", "vy", "vz", "P", "By", "Bz"):
+                assert b[q] == pytest.approx(a[q], abs=1e-11), q
+    assert rotations == 2
+
+
+@pytest.mark.parametrize("problem", NONCOPLANAR, ids=NONCOPLANAR_IDS)
+def test_noncoplanar_integral_conservation(problem):
+    test_integral_conservation(problem)
+
+
+def test_noncoplanar_symmetries():
+    """Turning all tangential vectors about x by an angle turns the solution; the mirror
+    x -> -x (states swapped, vx -> -vx, Bx -> -Bx) mirrors it."""
+    x = np.linspace(-0.6, 0.6, 1201)
+    base = solve(RJ2A, x, 0.2)
+    c, s = np.cos(0.7), np.sin(0.7)
+
+    def turn(st):
+        out = dict(st)
+        for a, b in (("vy", "vz"), ("By", "Bz")):
+            out[a] = c * st.get(a, 0.0) - s * st.get(b, 0.0)
+            out[b] = s * st.get(a, 0.0) + c * st.get(b, 0.0)
+        return out
+
+    turned = solve(RJ2A | {"left": turn(RJ2A["left"]), "right": turn(RJ2A["right"])}, x, 0.2)
+    np.testing.assert_allclose(turned["By"], c * base["By"] - s * base["Bz"], atol=1e-10)
+    np.testing.assert_allclose(turned["vz"], s * base["vy"] + c * base["vz"], atol=1e-10)
+    np.testing.assert_allclose(turned["rho"], base["rho"], atol=1e-10)
+
+    def flip(st):
+        return st | {"vx": -st.get("vx", 0.0)}
+
+    mirrored = solve(RJ2A | {"left": flip(RJ2A["right"]), "right": flip(RJ2A["left"]),
+                             "Bx": -RJ2A["Bx"]}, -x, 0.2)
+    for q in ("rho", "P", "vy", "vz", "By", "Bz"):
+        inside = np.abs(np.diff(base[q], prepend=base[q][0])) < 1e-3  # away from jumps
+        np.testing.assert_allclose(mirrored[q][inside], base[q][inside], atol=1e-10)
+    np.testing.assert_allclose(mirrored["vx"][inside], -base["vx"][inside], atol=1e-10)
+
+
+def test_noncoplanar_tends_to_coplanar_regular_solution():
+    """A 1e-6 out-of-plane field turns the coplanar regular problem into a non-coplanar one
+    with the same solution to O(1e-6) (rotations by ~1e-6 rad)."""
+    x = np.linspace(-0.5, 0.5, 2001)
+    plain = solve(REGULAR, x, 0.1)
+    tilted = REGULAR | {"right": REGULAR["right"] | {"Bz": 1e-6}}
+    st = structure(tilted)
+    assert [w["kind"] for w in st["waves"] if w["kind"] != "rotational"] == [
+        "fast_shock", "slow_rarefaction", "contact", "slow_shock", "fast_shock"]
+    assert max(abs(w["angle"]) for w in st["waves"] if w["kind"] == "rotational") < 1e-5
+    near = solve(tilted, x, 0.1)
+    for q in ("rho", "P", "vx", "vy", "By"):
+        assert np.mean(np.abs(near[q] - plain[q])) < 1e-5, q
+
+
+def test_noncoplanar_solve_is_fast():
+    import time
+
+    from jspmhd.exact import _riemann
+
+    _riemann._solve_parsed.cache_clear()
+    x = np.linspace(-0.6, 0.6, 4000)
+    start = time.perf_counter()
+    solve(RJ2A, x, 0.2)
+    assert time.perf_counter() - start < 0.1

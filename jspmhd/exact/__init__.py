@@ -1,4 +1,5 @@
-"""Exact reference solutions: coplanar ideal-MHD Riemann problems and linear MHD waves.
+"""Exact reference solutions: ideal-MHD Riemann problems (coplanar with compound waves, and
+non-coplanar in the regular seven-wave case) and linear MHD waves.
 
 Units mu0 = 1 (magnetic pressure B^2/2). Pure numpy (float64).
 """

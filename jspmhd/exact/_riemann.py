@@ -1,4 +1,8 @@
-"""Exact solution of coplanar ideal-MHD Riemann problems, in pure numpy.
+"""Exact solution of ideal-MHD Riemann problems, in pure numpy.
+
+Coplanar problems are solved here; non-coplanar ones (tangential fields or velocities not in
+one plane) by the regular seven-wave solver of ``_riemann_noncoplanar``, which reuses the
+wave curves below.
 
 Units mu0 = 1 (magnetic pressure B^2/2), ideal gas with adiabatic index ``gamma``.
 
@@ -32,8 +36,9 @@ from the same code through the mirror symmetry x -> -x, vx -> -vx, Bx -> -Bx of 
   Toro's exact hydrodynamic solver (Toro 2009, ch. 4), with Bt/rho frozen into the fluid.
 
 Limits (NotImplementedError): Bx != 0 with the tangential field zero on exactly one side
-(switch-on/switch-off waves); Bx != 0 with Bt = 0 on both sides but a jump in vt, or with a
-hydrodynamic solution that is not a valid MHD one; a Bt sign change that needs a rotational
+(switch-on/switch-off waves; also with a tangential velocity out of the other side's plane);
+Bx != 0 with Bt = 0 on both sides but a jump in vt, or with a hydrodynamic solution that is
+not a valid MHD one; a Bt sign change that needs a rotational
 discontinuity or intermediate shock followed by a slow shock (a non-unique continuum); a Bt
 reversal between the slow waves when the outer states have the same sign (strong tangential
 shear); composite waves of a non-convex fast or slow family (e.g. Ryu & Jones 1995 test 5b);
@@ -976,13 +981,16 @@ def _with_perp(frame: _Frame, s: dict) -> _Frame:
 
 @dataclass
 class _Solution:
-    """Waves left to right (one of them the contact) and the tangential frame of each side."""
+    """Waves left to right (one of them the contact) and the tangential frame of each side;
+    ``state_frames`` (non-coplanar solutions) gives the frame of each of the len(waves) + 1
+    constant states instead."""
 
     waves: list[_Wave]
     frame_L: _Frame
     frame_R: _Frame
     Bx: float
     gamma: float
+    state_frames: tuple[_Frame, ...] | None = None
 
     @property
     def contact_index(self) -> int:
@@ -990,6 +998,8 @@ class _Solution:
 
     def frames(self, i: int) -> tuple[_Frame, _Frame]:
         """Frames of the left and right state of wave i."""
+        if self.state_frames is not None:
+            return self.state_frames[i], self.state_frames[i + 1]
         c = self.contact_index
         return (self.frame_L if i <= c else self.frame_R), (self.frame_L if i < c
                                                              else self.frame_R)
@@ -1031,9 +1041,21 @@ def _solve_perpendicular(sL: dict, sR: dict, gamma: float) -> _Solution:
 
 
 def _solve_oblique(sL: dict, sR: dict, gamma: float) -> _Solution:
-    """Bx != 0: rotate into the common field plane, then solve the coplanar problem."""
+    """Bx != 0: rotate into the common field plane, then solve the coplanar problem; states
+    that are not coplanar go to the seven-wave solver (``_riemann_noncoplanar``)."""
     bx = sL["Bx"]
-    frame, L, R = _coplanar_frame(sL, sR)
+    try:
+        frame, L, R = _coplanar_frame(sL, sR)
+    except ValueError:
+        if math.hypot(sL["By"], sL["Bz"]) > 0.0 and math.hypot(sR["By"], sR["Bz"]) > 0.0:
+            from ._riemann_noncoplanar import solve_noncoplanar
+
+            return solve_noncoplanar(sL, sR, gamma)
+        raise NotImplementedError(
+            "mhd_riemann: Bx != 0 with the tangential field zero on one side and a tangential "
+            "velocity out of the other side's field plane (switch-on/off waves) is not "
+            "supported"
+        ) from None
     if L.Bt == 0.0 and R.Bt == 0.0:
         if L.vt != R.vt:
             raise NotImplementedError(
@@ -1097,7 +1119,7 @@ def _wave_names(waves: list[_Wave]) -> list[str]:
 
 
 def mhd_riemann_structure(left, right, gamma, *, Bx=None) -> dict:
-    """Wave structure of the exact coplanar MHD Riemann solution.
+    """Wave structure of the exact MHD Riemann solution (coplanar or not, module docstring).
 
     Args:
         left, right: the initial states, each a sequence (rho, P, vx, vy, vz, Bx, By, Bz) or a
@@ -1115,8 +1137,9 @@ def mhd_riemann_structure(left, right, gamma, *, Bx=None) -> dict:
             contact, slowR, intR, rotR, fastR), ``kind`` (fast_shock, fast_rarefaction,
             slow_shock, slow_rarefaction, intermediate_shock, rotational, contact), ``side``
             ("L", "R" or "" for the contact), ``speeds`` (speeds of its left and right edge,
-            equal for a discontinuity) and ``left_state`` / ``right_state`` (indices into
-            ``states``).
+            equal for a discontinuity), ``left_state`` / ``right_state`` (indices into
+            ``states``) and, for rotational discontinuities, ``angle``: the rotation of
+            (By, Bz) from its left to its right state, radians in [-pi, pi].
           ``speeds``: flat dict name -> speed: ``<name>_head`` and ``<name>_tail`` for
             rarefactions (the head faces the undisturbed outer state), ``<name>_shock`` for
             shocks, ``rotL`` / ``rotR`` for rotational discontinuities and ``contact``.
@@ -1124,7 +1147,7 @@ def mhd_riemann_structure(left, right, gamma, *, Bx=None) -> dict:
           ``gamma``, ``Bx``.
 
     Raises:
-        ValueError: invalid input (unequal Bx, rho <= 0, P <= 0, non-coplanar states).
+        ValueError: invalid input (unequal Bx, rho <= 0, P <= 0).
         NotImplementedError: configurations outside the supported set (module docstring).
     """
     sol = _solve(left, right, gamma, Bx)
@@ -1148,11 +1171,21 @@ def mhd_riemann_structure(left, right, gamma, *, Bx=None) -> dict:
             speeds[f"{name}_shock"] = w.lo
         add_state(w.right, sol.frames(i)[1])
     states[0]["name"], states[-1]["name"] = "L", "R"
+    for w in waves:
+        if w["kind"] == "rotational":
+            a, b = states[w["left_state"]], states[w["right_state"]]
+            turn = math.atan2(b["Bz"], b["By"]) - math.atan2(a["Bz"], a["By"])
+            w["angle"] = math.remainder(turn, 2.0 * math.pi)
     return {"gamma": sol.gamma, "Bx": sol.Bx, "states": states, "waves": waves, "speeds": speeds}
 
 
 def mhd_riemann(left, right, gamma, x, t, *, x0=0.0, Bx=None) -> dict[str, np.ndarray]:
-    """Exact solution of a coplanar ideal-MHD Riemann problem at positions x and time t.
+    """Exact solution of an ideal-MHD Riemann problem at positions x and time t.
+
+    Coplanar states (tangential fields parallel or antiparallel, tangential velocities in
+    their plane) are solved with the compound-wave handling of the module docstring;
+    non-coplanar ones (Bx != 0, By, Bz nonzero on both sides) get the regular seven-wave
+    solution: fast, rotational, slow, contact, slow, rotational, fast.
 
     Args:
         left, right: initial states for x < x0 and x > x0, each a sequence
@@ -1169,7 +1202,7 @@ def mhd_riemann(left, right, gamma, x, t, *, x0=0.0, Bx=None) -> dict[str, np.nd
         At a discontinuity (x exactly at x0 + speed t) the state on its right is returned.
 
     Raises:
-        ValueError: invalid input (unequal Bx, rho <= 0, P <= 0, t < 0, non-coplanar states).
+        ValueError: invalid input (unequal Bx, rho <= 0, P <= 0, t < 0).
         NotImplementedError: unsupported configurations (switch-on/off, vacuum; see the
             module docstring).
     """
