@@ -31,7 +31,7 @@ __all__ = ["Config"]
 
 ENERGY_VARIABLES = ("total", "thermal")
 TENSILE_ENERGY = ("paper", "conservative")
-RESISTIVITY_SIGNALS = ("fast", "shear")
+RESISTIVITY_SIGNALS = ("fast", "shear", "velocity")
 CHECKS = ("raise", "off")
 
 
@@ -75,7 +75,9 @@ class Config(eqx.Module):
         resistivity_signal: signal speed of the artificial resistivity: ``"fast"`` (the
             viscosity's v_sig, Price & Monaghan 2004a, the paper) or ``"shear"``
             (|v_ab x r_hat|, Price et al. 2018 as in Phantom: vanishes in uniform flows and
-            for compression, far less diffusive for transverse fields). Static.
+            for compression, far less diffusive for transverse fields) or ``"velocity"``
+            (|v_a - v_b|, the full relative speed, ndspmhd's choice for shock tubes with a
+            fixed alpha_B). Static.
         drift_fixed: move ``fixed`` particles with their own velocity (inflow boundaries);
             False keeps them in place. Static.
         checks: ``"raise"``: runtime checks inside compiled code (``eqx.error_if``: the h

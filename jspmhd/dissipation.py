@@ -5,7 +5,8 @@ Pair averages: rho_bar = (rho_a + rho_b)/2, F_bar = (F_ab(h_a)/Omega_a + F_ab(h_
 (F = dW/dr <= 0), alpha_bar = (alpha_a + alpha_b)/2.
 Signal speed: v_sig = (c_f,a + c_f,b - beta min(v_ab . r_hat, 0))/2 with the fast
 magnetosonic speeds along r_hat; the resistive term uses the same v_sig (or, with
-``resistivity_signal="shear"``, v_sig,B = |v_ab x r_hat| as Phantom does), the conductivity
+``resistivity_signal="shear"``, v_sig,B = |v_ab x r_hat| as Phantom does; with
+``"velocity"``, v_sig,B = |v_ab| as ndspmhd's shock tubes), the conductivity
 v_sig,u = sqrt(|P_a - P_b| / rho_bar).
 
     viscosity   dv_a/dt    += sum_b m_b alpha v_sig (v_ab.r) F_bar r_hat / rho_bar  (v_ab.r < 0)
@@ -91,7 +92,8 @@ def dissipation_rates(
     Per-particle scalars for a are (N,), vectors (3, N, 1); neighbour scalars are (N, K),
     vectors (3, N, K); rhat is (ndim, N, K); m_b is zero for padding. cf_a and cf_b are the
     fast speeds along r_hat of a and b, both (N, K). ``resistivity_signal`` (static):
-    ``"fast"`` uses v_sig for the resistivity too, ``"shear"`` uses |v_ab x r_hat|.
+    ``"fast"`` uses v_sig for the resistivity too, ``"shear"`` uses |v_ab x r_hat|,
+    ``"velocity"`` uses |v_ab| (all three components).
     """
     ndim = rhat.shape[0]
     v_ab = v_a - v_b
@@ -114,6 +116,8 @@ def dissipation_rates(
     if resistivity_signal == "shear":  # |v_ab x r_hat| (Price et al. 2018)
         v_perp = v_ab - vdotr[None] * pad3(rhat)
         vsig_B = safe_sqrt(dot(v_perp, v_perp))
+    elif resistivity_signal == "velocity":  # |v_a - v_b|
+        vsig_B = safe_sqrt(dot(v_ab, v_ab))
     else:
         vsig_B = vsig
     mq_res = m_b * alphaB * vsig_B * inv_rhobar**2 * Fbar

@@ -123,6 +123,40 @@ def test_shear_resistive_signal_is_zero_for_parallel_motion():
     np.testing.assert_allclose(with_res.dBrhodt, without.dBrhodt, rtol=0, atol=1e-14)
 
 
+def test_velocity_resistive_signal():
+    """v_sig,B = |v_ab|: equals the shear speed |v_ab x r_hat| for transverse motion in 1D,
+    is nonzero for motion along r_hat (where the shear speed vanishes); the total energy is
+    conserved and the heating is >= 0."""
+    box = jspmhd.Box([0.0], [1.0], periodic=True)
+    x = jspmhd.lattice(box, 32)
+    rng = np.random.default_rng(4)
+    B = np.stack([np.ones(32), rng.normal(size=32), rng.normal(size=32)], -1)
+    res = {"resistivity": "constant", "resistivity.alpha_max": 1.0}
+    rates = {}
+    for motion in ("transverse", "parallel"):
+        v = np.zeros((32, 3))
+        cols = [1, 2] if motion == "transverse" else [0]
+        v[:, cols] = rng.normal(size=(32, len(cols)))
+        base = jspmhd.Config(box=box, tensile_eps=0.0)
+        p, cfg = jspmhd.make_particles(base, x, 1.0 / 32, v=v, B=B, P=1.0)
+        for signal in ("shear", "velocity"):
+            d = jspmhd.derivatives(p, cfg.replace(resistivity_signal=signal, **res))
+            rates[motion, signal] = d.dBrhodt
+            if signal == "velocity":
+                assert energy_residual(p, d) < TOL
+                assert float(jnp.min(d.dudt_heating)) >= 0.0
+        off = jspmhd.derivatives(p, cfg.replace(resistivity="constant",
+                                                **{"resistivity.alpha_max": 0.0,
+                                                   "resistivity.alpha_min": 0.0}))
+        rates[motion, "off"] = off.dBrhodt
+    np.testing.assert_allclose(rates["transverse", "velocity"], rates["transverse", "shear"],
+                               rtol=0, atol=1e-13)
+    np.testing.assert_allclose(rates["parallel", "shear"], rates["parallel", "off"], rtol=0,
+                               atol=1e-14)
+    diff = jnp.max(jnp.abs(rates["parallel", "velocity"] - rates["parallel", "off"]))
+    assert float(diff) > 1e-2 * float(jnp.max(jnp.abs(rates["parallel", "off"])))
+
+
 def test_drift_fixed_moves_fixed_particles_with_their_velocity():
     box = jspmhd.Box([0.0], [1.0], periodic=False)
     x = jspmhd.lattice(box, 16)
