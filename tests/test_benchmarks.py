@@ -41,3 +41,13 @@ def test_bench_devices_runs_at_toy_size(capsys):
     assert len(rows) == 2 and all("error" not in r for r in rows), rows
     assert [(r["n"], r["dtype"]) for r in rows] == [(144, "float64"), (216, "float32")]
     assert all(r["rhs_ms"] > 0 and r["particle_steps_per_s"] > 0 for r in rows)
+
+
+def test_bench_resistivity_runs_at_toy_size(capsys):
+    rows = _load("bench_resistivity").main(["--problems", "ryu-jones-2a", "--choices",
+                                             "fixed-velocity", "--factor", "0.1",
+                                             "--t-end", "0.02"])
+    out = capsys.readouterr().out
+    (row,) = rows
+    assert "best per component, ryu-jones-2a: rho fixed-velocity" in out
+    assert all(0.0 < row[f] < 1.0 for f in ("rho", "vz", "Bz"))

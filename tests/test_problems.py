@@ -254,3 +254,72 @@ def test_blast_wave_3d_sets_up_and_conserves():
     assert energy_residual(q, d) < 1e-12
     res = simulate(p, c, 2e-4)
     assert bool(res.complete) and not bool(res.overflow) and int(res.steps) > 0
+
+
+def test_ryu_jones_2a_registered_with_its_exact_solution():
+    from jspmhd.exact import mhd_riemann_structure
+    from jspmhd.problems.ryu_jones import RYU_JONES_2A_LEFT, RYU_JONES_2A_RIGHT
+
+    spec = get_problem("ryu-jones-2a")
+    assert spec.ndim == 1 and spec.t_end == 0.2
+    assert math.isclose(spec.parameters["resolution"], 1 / 0.0007)
+    p, cfg = spec.setup(200.0)
+    rp = spec.riemann_problem(cfg)
+    assert rp["left"] == list(RYU_JONES_2A_LEFT) and rp["right"] == list(RYU_JONES_2A_RIGHT)
+    assert rp["gamma"] == pytest.approx(5 / 3) and cfg.drift_fixed
+    kinds = [w["kind"] for w in mhd_riemann_structure(rp["left"], rp["right"],
+                                                      rp["gamma"])["waves"]]
+    assert kinds.count("rotational") == 2 and len(kinds) == 7
+    x = np.asarray(p.x[:, 0])
+    left = x < 0
+    np.testing.assert_allclose(np.asarray(p.v)[left, 2], 0.5)
+    np.testing.assert_allclose(np.asarray(p.B)[~left, 1], 4 / np.sqrt(4 * np.pi))
+
+
+def test_shock_tube_resistivity_default_and_brio_wu_setting(bw):
+    _, cfg = shock_tube((1.0, 1.0, 0, 0, 0, 0.5, 1.0), (0.5, 0.5, 0, 0, 0, 0.5, 0.5),
+                        resolution=50)
+    assert isinstance(cfg.resistivity, jspmhd.switches.Constant)
+    assert float(cfg.resistivity.alpha_max) == 1.0 and cfg.resistivity_signal == "velocity"
+    _, cfg = shock_tube(resolution=50, resistivity_signal="shear")
+    assert cfg.resistivity_signal == "shear"
+    assert bw[1].resistivity_signal == "shear"  # Brio-Wu keeps its measured setting
+
+
+RJ2A_FIELDS = ("rho", "P", "vx", "vy", "vz", "By", "Bz")
+
+
+def _ryu_jones_2a_errors(factor, t_end=0.2):
+    """L1 errors of a ryu-jones-2a run (resolution factor x the Brio-Wu one) against the
+    exact solution at t_end, and those of the unevolved initial state."""
+    from jspmhd.exact import mhd_riemann
+    from jspmhd.simulation import run
+    from jspmhd.validation import l1_error_1d
+
+    spec = get_problem("ryu-jones-2a")
+    p, cfg = spec.setup(spec.parameters["resolution"] * factor)
+    rp = spec.riemann_problem(cfg)
+
+    def exact(x):
+        return mhd_riemann(rp["left"], rp["right"], rp["gamma"], x, t_end)
+
+    final, _ = run(p, cfg, t_end, progress=False, log=None)
+    return l1_error_1d(final, exact, RJ2A_FIELDS), l1_error_1d(p, exact, RJ2A_FIELDS)
+
+
+def test_ryu_jones_2a_short_run_follows_the_exact_solution():
+    """A coarse run (1/8 of the particles) to t = 0.05: every component, the transverse ones
+    included, is far closer to the non-coplanar exact solution than the initial state is."""
+    err, unevolved = _ryu_jones_2a_errors(0.125, t_end=0.05)
+    for f in RJ2A_FIELDS:
+        assert err[f] < 0.4 * unevolved[f], (f, err, unevolved)
+
+
+@pytest.mark.slow
+def test_ryu_jones_2a_converges_to_the_exact_solution():
+    """Every component's L1 error against the non-coplanar exact solution falls when the
+    resolution doubles (1/4, 1/2 and 1 times the Brio-Wu spacing's particle number)."""
+    errors = [_ryu_jones_2a_errors(f)[0] for f in (0.25, 0.5, 1.0)]
+    for coarse, fine in zip(errors, errors[1:]):
+        for f in RJ2A_FIELDS:
+            assert fine[f] < 0.8 * coarse[f], (f, errors)

@@ -14,6 +14,7 @@ from .field_loop import field_loop
 from .linear_wave import linear_wave, linear_wave_period
 from .orszag_tang import orszag_tang
 from .rotor import rotor
+from .ryu_jones import ryu_jones_2a
 from .shock_tube import shock_tube
 
 __all__ = [
@@ -31,5 +32,6 @@ __all__ = [
     "linear_wave_period",
     "orszag_tang",
     "rotor",
+    "ryu_jones_2a",
     "shock_tube",
 ]

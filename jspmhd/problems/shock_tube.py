@@ -21,7 +21,9 @@ anisotropic stress between them and the transverse (vy, By) dynamics go wrong (B
 (the right state of Brio-Wu: a static grid-scale mode with a growth rate ~1.6 N per unit time,
 N particles per unit length), so that errors grow with resolution; ``borve_correction = True``
 (subtract B (div B) from the force, Borve et al. 2001, as Phantom does) removes that
-instability and is the default here (``config_changes`` may override it).
+instability and is the default here (``config_changes`` may override it). Without a
+``config`` the resistivity is ``SHOCK_TUBE_RESISTIVITY`` (fixed alpha_B = 1, v_sig,B =
+|v_a - v_b|), measured better on every component than the switch with the shear speed.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ import numpy as np
 from .._config import Config
 from .._state import Box
 from ..setup import make_particles
+from ..switches import Constant
 from ._registry import MHD_DEFAULTS, register_problem
 
 __all__ = [
@@ -43,9 +46,19 @@ __all__ = [
     "STATE_KEYS",
     "jump_profile",
     "lattice_density_factor",
+    "SHOCK_TUBE_RESISTIVITY",
 ]
 
 STATE_KEYS = ("rho", "P", "vx", "vy", "vz", "Bx", "By", "Bz")
+
+
+#: The artificial resistivity of 1D shock tubes set up without a ``config``: fixed
+#: alpha_B = 1 with v_sig,B = |v_a - v_b| (ndspmhd's choice), in place of the Tricco & Price
+#: switch and the shear speed of ``MHD_DEFAULTS``. Measured by
+#: ``benchmarks/bench_resistivity.py`` at the Brio-Wu spacing: on Ryu & Jones 2a it lowers the
+#: L1 error of every component (vy, vz, By, Bz about 2x); on Brio-Wu it is within 2% of
+#: alpha_B = 1 with the shear speed (the `brio_wu` setting, kept) and below ndspmhd's figures.
+SHOCK_TUBE_RESISTIVITY = {"resistivity": Constant(1.0), "resistivity_signal": "velocity"}
 
 
 def parse_state(state, name: str = "state") -> dict[str, float]:
@@ -193,7 +206,9 @@ def shock_tube(
         normalise_mass: scale the (equal) particle mass by 1/`lattice_density_factor` so that
             the solved SPH density of the undisturbed states equals rho (otherwise it is
             higher by 0.18% for the cubic spline at hfact 1.2); the spacing is unchanged.
-        config: base `Config` (default: the seed defaults); its box is replaced.
+        config: base `Config` (default: ``MHD_DEFAULTS`` with the resistivity
+            ``SHOCK_TUBE_RESISTIVITY``, fixed alpha_B = 1 and v_sig,B = |v_a - v_b|); its box is
+            replaced.
         **config_changes: passed to ``Config.replace`` (e.g. ``energy_variable="thermal"``).
 
     Returns: (particles, config); ``particles.fixed`` marks the boundary layers.
@@ -211,7 +226,8 @@ def shock_tube(
         raise ValueError("smoothing, boundary_width and inflow_time must be >= 0")
 
     if config is None:
-        base = Config(box=Box([xa], [xb], periodic=False), **MHD_DEFAULTS)
+        base = Config(box=Box([xa], [xb], periodic=False),
+                      **(MHD_DEFAULTS | SHOCK_TUBE_RESISTIVITY))
     else:
         base = config
     probe = base.replace(**config_changes) if config_changes else base
