@@ -19,6 +19,8 @@ __all__ = ["exact_profiles", "plot_diagnostics", "plot_map", "plot_profiles", "p
 
 #: fields drawn by `plot_snapshot` for 1D runs
 PROFILE_FIELDS = ("rho", "P", "vx", "vy", "By", "u")
+#: added to the 1D profiles of a run whose Riemann problem has vz or Bz (non-coplanar tubes)
+PROFILE_FIELDS_3C = ("vz", "Bz")
 
 
 def _pyplot():
@@ -135,7 +137,7 @@ def exact_profiles(riemann: dict, x, t: float, names=PROFILE_FIELDS, n: int = 20
         names: fields wanted (those of `PROFILE_FIELDS` the solution has: u from P/rho).
 
     Returns: dict name -> (x_exact (n,), values (n,)); empty if the solver does not cover
-    the case (e.g. non-coplanar states).
+    the case (e.g. switch-on/off waves).
     """
     from .exact import mhd_riemann
 
@@ -198,7 +200,8 @@ def plot_diagnostics(path, out=None):
 def plot_snapshot(path, snapshot: int = -1, field: str | None = None, out=None, *,
                   nx: int = 256, exact: dict | bool | None = None):
     """Plot snapshot ``snapshot`` of a run file: a density (or ``field``) map in 2D, profiles
-    of rho, P, vx, vy, By, u (or ``field`` only) in 1D.
+    of rho, P, vx, vy, By, u (and vz, Bz where the recorded Riemann problem has them) or
+    ``field`` only in 1D.
 
     Args:
         path: the HDF5 run file.
@@ -221,9 +224,13 @@ def plot_snapshot(path, snapshot: int = -1, field: str | None = None, out=None, 
     ndim = int(data.attrs.get("ndim", np.asarray(s["x"]).shape[1]))
     title = f"{data.attrs.get('problem') or 'run'}  t = {s['time']:.4g}"
     if ndim == 1:
+        riemann = data.attrs.get("riemann")
         names = (field,) if field else PROFILE_FIELDS
+        if not field and isinstance(riemann, dict) and any(
+                state[i] != 0.0 for state in (riemann["left"], riemann["right"]) for i in (4, 7)):
+            names = names + PROFILE_FIELDS_3C  # vz, Bz: entries 4, 7 of (rho, P, ..., Bz)
         fields = {name: np.asarray(field_values(s, name)) for name in names}
-        if exact is None and isinstance(data.attrs.get("riemann"), dict):
+        if exact is None and isinstance(riemann, dict):
             exact = exact_profiles(data.attrs["riemann"], np.asarray(s["x"])[:, 0],
                                    s["time"], names)
         exact = exact or None

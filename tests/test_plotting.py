@@ -54,9 +54,19 @@ def test_shock_tube_plot_overlays_the_exact_solution(brio_wu_file, monkeypatch, 
 
 
 def test_exact_profiles_outside_the_solver_are_left_out():
+    switch_off = {"left": [1, 1, 0, 0, 0, 0.75, 1, 0], "right": [0.125, 0.1, 0, 0, 0, 0.75,
+                                                                 0, 0], "gamma": 2.0}
+    assert plotting.exact_profiles(switch_off, np.linspace(-0.5, 0.5, 10), 0.1) == {}
+
+
+def test_exact_profiles_of_a_non_coplanar_problem():
     non_coplanar = {"left": [1, 1, 0, 0, 0, 0.75, 1, 0], "right": [0.125, 0.1, 0, 0, 0, 0.75,
                                                                    0, 1], "gamma": 2.0}
-    assert plotting.exact_profiles(non_coplanar, np.linspace(-0.5, 0.5, 10), 0.1) == {}
+    prof = plotting.exact_profiles(non_coplanar, np.linspace(-0.5, 0.5, 10), 0.1,
+                                   plotting.PROFILE_FIELDS + plotting.PROFILE_FIELDS_3C)
+    assert set(prof) == {"rho", "P", "vx", "vy", "By", "u", "vz", "Bz"}
+    x, bz = prof["Bz"]
+    assert bz[0] == 0.0 and bz[-1] == 1.0 and np.all(np.isfinite(bz))
 
 
 def test_diagnostics_plot(brio_wu_file, tmp_path):
