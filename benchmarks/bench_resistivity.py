@@ -15,8 +15,9 @@ resolution) and each resistivity choice
 
 everything else as the problem sets it up, it prints the volume-weighted L1 errors over
 |x| < 0.45 (`jspmhd.validation.l1_error_1d`) of rho, P, vx, vy, vz, By, Bz against the exact
-solution (`jspmhd.exact.mhd_riemann`), and for Brio-Wu the ndspmhd figures of the reference
-README next to them. One run at the Brio-Wu spacing takes ~30 s on one core.
+solution (`jspmhd.exact.mhd_riemann`), and ndspmhd's figures next to them (Brio-Wu: the
+reference README's; Ryu & Jones 2a: ``NDSPMHD_RYU_JONES_2A``). One run at the Brio-Wu spacing
+takes ~30 s on one core.
 """
 
 from __future__ import annotations
@@ -35,6 +36,14 @@ from jspmhd.validation import l1_error_1d
 FIELDS = ("rho", "P", "vx", "vy", "vz", "By", "Bz")
 #: ndspmhd on Brio-Wu, 720 + 90 particles, alpha_B = 1 (the reference README)
 NDSPMHD_BRIO_WU = {"rho": 0.0075, "P": 0.0116, "vx": 0.0266, "vy": 0.0383, "By": 0.0193}
+#: ndspmhd (rev 524db2d1, 1D, its default input: thermal energy, viscosity switch alpha >= 0.1,
+#: fixed alpha_B = 1 with v_sig,B = |v_a - v_b|, conductivity switch) on Ryu & Jones 2a with
+#: its shock setup (setup_shock1DND_mhd2.f90, states from a .shk file, 6 fixed particles per
+#: end) widened to [-1.5, 1.5] so that its drifting inflow boundary stays far away; psep
+#: 0.000756 (left spacing 0.0007); same L1 measure, |x| < 0.45, t = 0.2.
+NDSPMHD_RYU_JONES_2A = {"rho": 0.0039, "P": 0.0059, "vx": 0.00095, "vy": 0.0029, "vz": 0.0026,
+                        "By": 0.0037, "Bz": 0.0032}
+NDSPMHD = {"brio-wu": NDSPMHD_BRIO_WU, "ryu-jones-2a": NDSPMHD_RYU_JONES_2A}
 SWITCHES = {"switch": lambda: TriccoPrice2013(alpha_max=1.0), "fixed": lambda: Constant(1.0)}
 SIGNALS = ("shear", "velocity", "fast")
 CHOICES = tuple(f"{a}-{s}" for a in SWITCHES for s in SIGNALS)
@@ -82,10 +91,10 @@ def main(argv=None) -> list[dict]:
             rows.append({"problem": problem, "choice": choice, "wall": wall, **err})
             print(f"{problem:<14} {choice:<16}" + "".join(f"{err[f]:9.5f}" for f in FIELDS)
                   + f"{wall:6.0f}s", flush=True)
-        if problem == "brio-wu" and args.factor == 1.0 and args.t_end is None:
+        if problem in NDSPMHD and args.factor == 1.0 and args.t_end is None:
+            ref = NDSPMHD[problem]
             print(f"{problem:<14} {'ndspmhd':<16}" + "".join(
-                f"{NDSPMHD_BRIO_WU[f]:9.4f}" if f in NDSPMHD_BRIO_WU else f"{'':>9}"
-                for f in FIELDS), flush=True)
+                f"{ref[f]:9.5f}" if f in ref else f"{'':>9}" for f in FIELDS), flush=True)
     for problem in args.problems.split(","):
         mine = [r for r in rows if r["problem"] == problem]
         moving = [f for f in FIELDS if max(r[f] for r in mine) > 1e-12]  # Brio-Wu: vz = Bz = 0
