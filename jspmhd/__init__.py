@@ -30,6 +30,20 @@ def _accelerator_plugin_installed() -> bool:
                for name in ("jax_plugins", "jax_cuda12_plugin", "jax_cuda13_plugin", "libtpu"))
 
 
+def _multi_process_job() -> bool:
+    """Whether the environment describes a multi-process job (JAX's variables, SLURM, MPI)."""
+    env = os.environ
+
+    def more_than_one(name):
+        try:
+            return int(env.get(name, "1")) > 1
+        except ValueError:
+            return False
+
+    return bool(env.get("JAX_COORDINATOR_ADDRESS")) or any(
+        more_than_one(n) for n in ("JAX_NUM_PROCESSES", "SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE"))
+
+
 def _float64_by_default() -> bool:
     """float64 on CPU; float32 on accelerators (GPUs run float64 at a fraction of the speed),
     unless ``JSPMHD_FLOAT32=1`` or ``JSPMHD_FLOAT64=1`` says otherwise."""
@@ -42,8 +56,8 @@ def _float64_by_default() -> bool:
         return True
     if not _accelerator_plugin_installed():  # CPU only (the backend is not started, so that
         return True                          # jax.distributed.initialize may still run)
-    if os.environ.get("JAX_COORDINATOR_ADDRESS"):  # a multi-process accelerator job: the
-        return False                               # backend must wait for initialize
+    if _multi_process_job():  # an accelerator job of several processes: the backend must
+        return False          # wait for jax.distributed.initialize
     try:
         return jax.default_backend() == "cpu"
     except RuntimeError:  # no backend at all: let JAX report it at first use

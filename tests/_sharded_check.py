@@ -65,6 +65,15 @@ if mode == "quick":
     except ValueError as err:
         report["uneven"] = str(err)
     report["fields"] = {f: relative(getattr(finaln, f), getattr(final1, f)) for f in FIELDS}
+    # the memory benchmark at toy size on these devices
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "bench_sharding.py"
+    spec = importlib.util.spec_from_file_location("bench_sharding", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    report["bench"] = bench.main(["--cases", "2d:8", "--devices", f"1,{n_dev}"])
     print(json.dumps(report))
     sys.exit(0)
 

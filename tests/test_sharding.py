@@ -59,6 +59,12 @@ def test_four_devices_equal_one_device_and_gradients_agree(tmp_path):
     assert g1 != 0 and abs(g4 - g1) <= 1e-12 * abs(g1)
     assert abs(report["loss"][1] - report["loss"][0]) <= 1e-12 * abs(report["loss"][0])
     assert report["uneven"].startswith("devices: 255 particles do not split evenly over 4")
+    # benchmarks/bench_sharding.py at toy size: each device holds a quarter of the state and
+    # receives the rest of the neighbour data by all-gathers
+    one, four = report["bench"]
+    assert (one["devices"], four["devices"]) == (1, 4)
+    assert four["own_state"] == one["own_state"] / 4
+    assert four["argument"] < one["argument"] and one["gathered"] == 0 < four["gathered"]
 
 
 @pytest.mark.slow
