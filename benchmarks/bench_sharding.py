@@ -4,7 +4,9 @@ For each state and device count the right-hand side (`jspmhd.equations._derivati
 compiled with the particles sharded over a 1D mesh (`jspmhd.sharding`), and XLA's memory
 analysis of the compiled program gives the bytes one device holds (arguments, outputs,
 temporaries); the all-gathers that XLA inserted are read from the program text: their
-result bytes per device over the device's own share of the state is the halo fraction.
+result bytes per device over the device's own share of the state is the halo fraction
+(the fields are gathered where each pass needs them, several times per evaluation, so it
+can exceed the (D - 1)/D of one copy of the rest of the state).
 Without a multi-device machine, run it on CPU devices:
 
     XLA_FLAGS=--xla_force_host_platform_device_count=8 \\
