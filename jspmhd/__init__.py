@@ -89,7 +89,7 @@ __version__ = "0.1.0"
 # submodules, imported on first access (``jspmhd.lagrangian.accelerations`` after a bare
 # ``import jspmhd``), as numpy and scipy do
 _SUBMODULES = (
-    "cli", "density", "dissipation", "energy", "eos", "equations", "exact", "gradients",
+    "cleaning", "cli", "density", "dissipation", "energy", "eos", "equations", "exact", "gradients",
     "induction", "integrate", "io", "kernels", "lagrangian", "momentum", "neighbours",
     "interop", "plotting", "problems", "render", "setup", "simulation", "switches", "tensile",
     "tune",
@@ -125,6 +125,7 @@ __all__ = [
     "astype",
     "default_dtype",
     "check_particles",
+    "cleaning",
     "density",
     "derivatives",
     "diagnostics",

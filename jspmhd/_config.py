@@ -33,6 +33,7 @@ ENERGY_VARIABLES = ("total", "thermal")
 TENSILE_ENERGY = ("paper", "conservative")
 RESISTIVITY_SIGNALS = ("fast", "shear")
 CHECKS = ("raise", "off")
+CLEANING = ("none", "hyperbolic")
 
 
 def _float(x):
@@ -81,6 +82,13 @@ class Config(eqx.Module):
         checks: ``"raise"``: runtime checks inside compiled code (``eqx.error_if``: the h
             solve did not converge) raise; ``"off"``: they are not traced (vmapped parameter
             scans, where one bad member must not abort the batch). Static.
+        cleaning: divergence cleaning of B (`jspmhd.cleaning`): ``"none"`` (the paper) or
+            ``"hyperbolic"`` (constrained hyperbolic/parabolic cleaning, Tricco & Price 2012,
+            with psi/c_h evolved, Tricco, Price & Bate 2016, as in Phantom). Static.
+        cleaning_sigma: the parabolic decay factor sigma, 1/tau = sigma c_h / h (1.0, as
+            Phantom's psidecayfac); 0 turns the parabolic term off.
+        cleaning_overclean: c_h = cleaning_overclean times the particle's fast speed
+            sqrt(c^2 + v_A^2) (1.0, as Phantom's overcleanfac); it enters the time step.
         viscosity_beta: beta in the signal velocity v_sig = (c_a + c_b - beta v_ab.r)/2 (2).
         courant: C_cour of the time step (0.3); force_factor: C_force (0.25).
         energy_variable: ``"total"`` (e = v^2/2 + u + B^2/2rho, eq. 16) or ``"thermal"`` (u).
@@ -106,6 +114,9 @@ class Config(eqx.Module):
     resistivity_signal: str = eqx.field(static=True, default="fast")
     drift_fixed: bool = eqx.field(static=True, default=False)
     checks: str = eqx.field(static=True, default="raise")
+    cleaning: str = eqx.field(static=True, default="none")
+    cleaning_sigma: Array = eqx.field(default=1.0, converter=_float)
+    cleaning_overclean: Array = eqx.field(default=1.0, converter=_float)
     viscosity: AbstractSwitch = eqx.field(default_factory=MorrisMonaghan)
     resistivity: AbstractSwitch = eqx.field(default_factory=TriccoPrice2013)
     conductivity: AbstractSwitch = eqx.field(default_factory=Price2008)
@@ -135,14 +146,16 @@ class Config(eqx.Module):
         """The same config with every term outside the action off, i.e. the conservative
         equations that the Lagrangian derives (`jspmhd.lagrangian`): artificial viscosity,
         resistivity and conductivity (``Constant(0)`` switches), the tensile correction
-        (``tensile_eps = 0``) and the Borve source-term correction
-        (``borve_correction = False``). Everything else (kernel, EOS, hfact, box, time-step
+        (``tensile_eps = 0``), the Borve source-term correction
+        (``borve_correction = False``) and divergence cleaning (``cleaning = "none"``: psi
+        is not part of the action). Everything else (kernel, EOS, hfact, box, time-step
         factors, neighbour capacity) is kept."""
         from .switches import Constant
 
         return dataclasses.replace(
             self, viscosity=Constant(0.0), resistivity=Constant(0.0),
             conductivity=Constant(0.0), tensile_eps=0.0, borve_correction=False,
+            cleaning="none",
         )
 
     def validate(self) -> None:
@@ -158,6 +171,8 @@ class Config(eqx.Module):
         if self.resistivity_signal not in RESISTIVITY_SIGNALS:
             raise ValueError(f"resistivity_signal: got {self.resistivity_signal!r}; allowed: "
                              f"{RESISTIVITY_SIGNALS}")
+        if self.cleaning not in CLEANING:
+            raise ValueError(f"cleaning: got {self.cleaning!r}; allowed: {CLEANING}")
         if self.checks not in CHECKS:
             raise ValueError(f"checks: got {self.checks!r}; allowed: {CHECKS}")
         for name in ("borve_correction", "drift_fixed"):
@@ -176,6 +191,8 @@ class Config(eqx.Module):
             "tensile_eps": (lambda v: v >= 0, ">= 0"),
             "tensile_n": (lambda v: v >= 0, ">= 0"),
             "viscosity_beta": (lambda v: v >= 0, ">= 0"),
+            "cleaning_sigma": (lambda v: v >= 0, ">= 0"),
+            "cleaning_overclean": (lambda v: v > 0, "> 0"),
             "courant": (lambda v: (v > 0) & (v <= 1), "in (0, 1]"),
             "force_factor": (lambda v: (v > 0) & (v <= 1), "in (0, 1]"),
         }

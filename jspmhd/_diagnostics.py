@@ -8,6 +8,7 @@ from jaxtyping import Array
 from ._config import Config
 from ._pairs import safe_sqrt
 from ._state import Particles
+from .cleaning import cleaning_energy
 from .equations import Derivatives, derivatives, internal_energy
 
 __all__ = ["diagnostics", "diagnostics_from"]
@@ -17,7 +18,9 @@ def diagnostics_from(particles: Particles, config: Config, deriv: Derivatives) -
     """Diagnostics from a state and its `Derivatives` (no extra neighbour pass; jit-able).
 
     Returns a dict of scalars (and 3-vectors for momenta and integrals):
-        kinetic_energy, thermal_energy, magnetic_energy, total_energy,
+        kinetic_energy, thermal_energy, magnetic_energy, cleaning_energy
+        (sum m (psi/c_h)^2 / (2 rho), `jspmhd.cleaning`; 0 without cleaning), total_energy
+        (the sum of the four: the quantity the hyperbolic cleaning conserves),
         momentum (3,), angular_momentum (3,) (about the origin, positions padded to 3D),
         B_integral (3,) = sum (m/rho) B, divB_mean and divB_max of h |div B| / |B|.
     """
@@ -27,6 +30,7 @@ def diagnostics_from(particles: Particles, config: Config, deriv: Derivatives) -
     ekin = 0.5 * jnp.sum(m * jnp.sum(v**2, axis=-1))
     etherm = jnp.sum(m * u)
     emag = 0.5 * jnp.sum(m * jnp.sum(B**2, axis=-1) / rho)
+    eclean = cleaning_energy(m, rho, particles.psi)
     x3 = jnp.pad(particles.x, ((0, 0), (0, 3 - particles.ndim)))
     Bmag = safe_sqrt(jnp.sum(B**2, axis=-1))
     err = jnp.where(Bmag > 0, deriv.h * jnp.abs(deriv.gradients.div_B)
@@ -35,7 +39,8 @@ def diagnostics_from(particles: Particles, config: Config, deriv: Derivatives) -
         "kinetic_energy": ekin,
         "thermal_energy": etherm,
         "magnetic_energy": emag,
-        "total_energy": ekin + etherm + emag,
+        "cleaning_energy": eclean,
+        "total_energy": ekin + etherm + emag + eclean,
         "momentum": jnp.sum(m[:, None] * v, axis=0),
         "angular_momentum": jnp.sum(m[:, None] * jnp.cross(x3, v), axis=0),
         "B_integral": jnp.sum((m / rho)[:, None] * B, axis=0),

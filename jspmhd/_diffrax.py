@@ -44,8 +44,9 @@ _OVERFLOW = ("neighbours: the neighbour list overflowed during a diffrax solve (
 
 
 class ODEState(eqx.Module):
-    """The ODE state: x (N, ndim), v (N, 3), Brho (N, 3), energy, alpha, alpha_B, alpha_u and
-    h (N,) (h: the initial guess of the density solve, see the module doc)."""
+    """The ODE state: x (N, ndim), v (N, 3), Brho (N, 3), energy, alpha, alpha_B, alpha_u,
+    psi (the cleaning field psi/c_h) and h (N,) (h: the initial guess of the density solve,
+    see the module doc)."""
 
     x: Array
     v: Array
@@ -54,6 +55,7 @@ class ODEState(eqx.Module):
     alpha: Array
     alpha_B: Array
     alpha_u: Array
+    psi: Array
     h: Array
 
 
@@ -61,7 +63,7 @@ def state_from_particles(particles: Particles) -> ODEState:
     """The `ODEState` of a `Particles`."""
     return ODEState(x=particles.x, v=particles.v, Brho=particles.Brho, energy=particles.energy,
                     alpha=particles.alpha, alpha_B=particles.alpha_B, alpha_u=particles.alpha_u,
-                    h=particles.h)
+                    psi=particles.psi, h=particles.h)
 
 
 def particles_from_state(y: ODEState, template: Particles) -> Particles:
@@ -69,7 +71,8 @@ def particles_from_state(y: ODEState, template: Particles) -> Particles:
     pressure from ``template`` (call `jspmhd.integrate.with_cache` after an evaluation, or
     use `solve`, for a consistent cache)."""
     return dataclasses.replace(template, x=y.x, v=y.v, Brho=y.Brho, energy=y.energy,
-                               alpha=y.alpha, alpha_B=y.alpha_B, alpha_u=y.alpha_u, h=y.h)
+                               alpha=y.alpha, alpha_B=y.alpha_B, alpha_u=y.alpha_u, psi=y.psi,
+                               h=y.h)
 
 
 def vector_field(t, y: ODEState, args) -> ODEState:
@@ -89,7 +92,7 @@ def vector_field(t, y: ODEState, args) -> ODEState:
     dx = jnp.where(p.fixed[:, None], 0.0, y.v[:, :ndim])
     dh = -y.h * d.drhodt / (ndim * d.rho)
     rates = ODEState(x=dx, v=d.dvdt, Brho=d.dBrhodt, energy=d.denergydt, alpha=d.dalphadt,
-                     alpha_B=d.dalphaBdt, alpha_u=d.dalphaudt, h=dh)
+                     alpha_B=d.dalphaBdt, alpha_u=d.dalphaudt, psi=d.dpsidt, h=dh)
     if check_overflow:
         rates = eqx.error_if(rates, d.overflow, _OVERFLOW)
     return rates

@@ -103,6 +103,10 @@ class Particles(eqx.Module):
             ``rho`` and ``u`` whenever the density is solved).
         fixed: boundary-particle mask (True: not evolved), (N,) bool.
         energy_variable: ``"total"`` or ``"thermal"`` (static): what ``energy`` holds.
+        psi: the divergence-cleaning field divided by the cleaning speed, psi/c_h, (N,)
+            (Tricco, Price & Bate 2016; evolved only with ``Config.cleaning="hyperbolic"``).
+            Optional in the constructor: zeros if not given (states without cleaning, files
+            written before it existed).
     """
 
     x: Array
@@ -118,6 +122,17 @@ class Particles(eqx.Module):
     pressure: Array
     fixed: Array
     energy_variable: str = eqx.field(static=True, default="total")
+    psi: Array = None
+
+    def __init__(self, x, v, m, Brho, energy, h, rho, alpha, alpha_B, alpha_u, pressure, fixed,
+                 energy_variable="total", psi=None):
+        self.x, self.v, self.m, self.Brho, self.energy = x, v, m, Brho, energy
+        self.h, self.rho, self.alpha, self.alpha_B, self.alpha_u = h, rho, alpha, alpha_B, alpha_u
+        self.pressure, self.fixed, self.energy_variable = pressure, fixed, energy_variable
+        if psi is None:  # no cleaning field given: zeros shaped and typed like rho
+            psi = (np.zeros(np.shape(rho), np.asarray(rho).dtype) if isinstance(rho, np.ndarray)
+                   else jnp.zeros_like(rho))
+        self.psi = psi
 
     @property
     def n(self) -> int:

@@ -21,6 +21,7 @@ from ._checks import OVERFLOW, checked, is_concrete
 from ._config import Config
 from ._pairs import Pairs, as_columns, dot, gather, gather_vector, safe_sqrt
 from ._state import Particles
+from .cleaning import cleaning_induction, cleaning_speed, psi_rate
 from .density import DensityResult, density_on_list, density_on_rows, unconverged
 from .dissipation import dissipation_rates, fast_speed_along
 from .energy import thermal_energy_rate, total_energy_rate
@@ -48,6 +49,9 @@ class Derivatives(eqx.Module):
         dudt: thermal-energy rate (N,) (adiabatic + dissipative + tensile heating if any).
         drhodt: continuity-equation rate of the density sum (N,).
         dalphadt, dalphaBdt, dalphaudt: switch rates (N,).
+        dpsidt: rate of the cleaning field psi/c_h (N,) (zeros with ``cleaning="none"``).
+        dpsidt_decay: its parabolic part -sigma c_h (psi/c_h) / h (N,).
+        cleaning_speed: c_h (N,) (zeros with ``cleaning="none"``).
         dvdt_tensile: the tensile-correction part of dvdt (N, 3).
         dudt_dissipation: heating + conduction part of dudt (N,).
         dudt_heating: viscous + resistive heating (N,), >= 0 particle by particle.
@@ -68,6 +72,9 @@ class Derivatives(eqx.Module):
     dalphadt: Array
     dalphaBdt: Array
     dalphaudt: Array
+    dpsidt: Array
+    dpsidt_decay: Array
+    cleaning_speed: Array
     dvdt_tensile: Array
     dudt_dissipation: Array
     dudt_heating: Array
@@ -190,12 +197,14 @@ def _gradient_pass(particles: Particles, config: Config, st: dict):
 
 def _force_pass(particles: Particles, config: Config, st: dict, alphas) -> dict:
     """Stage 3: the pair pass of the rates. Returns a dict of (N, 3) / (N,) arrays: dvdt,
-    dBrhodt, dvdt_R, dudt, dedt, drhodt, dudt_dissipation, heating, vsig_max."""
+    dBrhodt, dvdt_R, dudt, dedt, drhodt, dudt_dissipation, heating, vsig_max. With cleaning
+    on, ``st["psi"]`` is psi = c_h psi_hat (N,)."""
     kernel, box, ndim = config.kernel, config.box, particles.ndim
     v, B = st["v"], st["B"]
     P, c, u, rho, h, inv_h, inv_omega, coef = (
         st[k] for k in ("P", "c", "u", "rho", "h", "inv_h", "inv_omega", "coef"))
     alpha, alpha_B, alpha_u = alphas
+    psi = st.get("psi")
 
     # pass 2: momentum (13), induction (17), energy (16) / thermal, tensile correction
     # (14-15), dissipation and the signal speeds of the time step
@@ -231,6 +240,11 @@ def _force_pass(particles: Particles, config: Config, st: dict, alphas) -> dict:
                                                           coef_a, coef_b)[None]
             dvdt = dvdt - dvdt_divB
             dedt = dedt - dot(a["v"].T, dvdt_divB)  # its work goes into e, u unchanged
+        if config.cleaning != "none":  # -grad psi / rho, symmetric form (jspmhd.cleaning)
+            dBrhodt_psi = cleaning_induction(m_b, a["psi"], gather(psi, nb), gradW_a, gradW_b,
+                                             coef_a, coef_b)
+            dBrhodt = dBrhodt + dBrhodt_psi
+            dedt = dedt + dot(a["B"].T, dBrhodt_psi)  # B . d(B/rho)/dt: into e, u unchanged
 
         R = tensile_factor_or_zero(kernel, r, a["h"][:, None], h_b, config.hfact,
                                    config.tensile_eps, config.tensile_n)
@@ -261,6 +275,9 @@ def _force_pass(particles: Particles, config: Config, st: dict, alphas) -> dict:
     own = {k: st[k] for k in ("v", "B", "P", "c", "u", "rho", "h", "inv_h", "inv_omega",
                               "coef", "omega")}
     own.update(alpha=alpha, alpha_B=alpha_B, alpha_u=alpha_u)
+    if config.cleaning != "none":
+        own["psi"] = psi
+
     def combine(main, tail):
         out = jax.tree.map(jnp.add, main, tail)
         out["vsig_max"] = jnp.maximum(main["vsig_max"], tail["vsig_max"])
@@ -275,6 +292,11 @@ def _derivatives(particles: Particles, config: Config) -> Derivatives:
     grads, inputs, alphas, rates = _gradient_pass(particles, config, st)
     alpha, alpha_B, alpha_u = alphas
     dalpha, dalpha_B, dalpha_u = rates
+    cleaning = config.cleaning != "none"
+    c_h = (cleaning_speed(inputs.fast_speed, config.cleaning_overclean) if cleaning
+           else jnp.zeros_like(st["h"]))
+    if cleaning:
+        st = dict(st, psi=c_h * particles.psi)
     out = _force_pass(particles, config, st, alphas)
     h, rho, omega, P, c, u = (st[k] for k in ("h", "rho", "omega", "P", "c", "u"))
     nlist, dens = st["nlist"], st["density"]
@@ -282,9 +304,16 @@ def _derivatives(particles: Particles, config: Config) -> Derivatives:
                                                           "dedt"))
     drhodt = out["drhodt"]
     denergydt = dedt if particles.energy_variable == "total" else dudt
+    if cleaning:  # d(psi/c_h)/dt, div v from the continuity equation (jspmhd.cleaning)
+        dpsidt, dpsidt_decay = psi_rate(particles.psi, c_h, grads.div_B, -drhodt / rho, h,
+                                        config.cleaning_sigma)
+    else:
+        dpsidt = dpsidt_decay = jnp.zeros_like(h)
 
     # time step: C_cour h / max_b v_sig and C_force sqrt(h/|a|)
     vsig_max = jnp.maximum(out["vsig_max"], inputs.fast_speed)
+    if cleaning:  # the cleaning wave (Phantom includes c_h in the signal speed)
+        vsig_max = jnp.maximum(vsig_max, c_h)
     accel = safe_sqrt(jnp.sum(dvdt**2, axis=-1))
     dt_cour = config.courant * h / jnp.where(vsig_max > 0, vsig_max, 1.0)
     dt_cour = jnp.where(vsig_max > 0, dt_cour, jnp.inf)
@@ -300,6 +329,7 @@ def _derivatives(particles: Particles, config: Config) -> Derivatives:
         dvdt=zero_fixed(dvdt), dBrhodt=zero_fixed(dBrhodt), denergydt=zero_fixed(denergydt),
         dudt=zero_fixed(dudt), drhodt=drhodt, dalphadt=zero_fixed(dalpha),
         dalphaBdt=zero_fixed(dalpha_B), dalphaudt=zero_fixed(dalpha_u),
+        dpsidt=zero_fixed(dpsidt), dpsidt_decay=zero_fixed(dpsidt_decay), cleaning_speed=c_h,
         dvdt_tensile=zero_fixed(dvdt_R), dudt_dissipation=zero_fixed(out["dudt_dissipation"]),
         dudt_heating=zero_fixed(out["heating"]),
         h=h, rho=rho, omega=omega, pressure=P, sound_speed=c, u=u,
@@ -331,12 +361,12 @@ def check_particles(particles: Particles, config: Config) -> None:
         raise ValueError(f"x: positions are {ndim}D but the box is {config.box.ndim}D")
     shapes = {"v": (n, 3), "Brho": (n, 3), "m": (n,), "energy": (n,), "h": (n,), "rho": (n,),
               "alpha": (n,), "alpha_B": (n,), "alpha_u": (n,), "fixed": (n,),
-              "pressure": (n,)}
+              "pressure": (n,), "psi": (n,)}
     for name, shape in shapes.items():
         got = getattr(particles, name).shape
         if got != shape:
             raise ValueError(f"{name}: expected shape {shape}, got {got}")
-    for name in ("x", "v", "Brho", "m", "energy", "h", "rho"):
+    for name in ("x", "v", "Brho", "m", "energy", "h", "rho", "psi"):
         if not np.all(np.isfinite(np.asarray(getattr(particles, name)))):
             raise ValueError(f"{name}: contains NaN or infinite values")
     for name in ("m", "h", "rho"):

@@ -1,11 +1,11 @@
 """Time integrators: one SPMHD time step as a pure, jit-able function.
 
 An integrator advances the evolved variables of `Particles` - positions ``x``, velocities
-``v``, ``Brho`` = B/rho, ``energy`` and the switch values ``alpha``, ``alpha_B``,
-``alpha_u`` - by one step ``dt``. Every integrator here costs ONE right-hand-side
-evaluation (`jspmhd.equations.derivatives`) per step: the rates at the start of a step are
-those of the previous step's evaluation, carried from step to step as `Rates` (``init``
-computes the first ones).
+``v``, ``Brho`` = B/rho, ``energy``, the switch values ``alpha``, ``alpha_B``,
+``alpha_u`` and the cleaning field ``psi`` - by one step ``dt``. Every integrator here
+costs ONE right-hand-side evaluation (`jspmhd.equations.derivatives`) per step: the rates
+at the start of a step are those of the previous step's evaluation, carried from step to
+step as `Rates` (``init`` computes the first ones).
 
 After a step the cached ``h`` and ``rho`` of the particles are those of the step's
 evaluation (the density solve at the new positions for `Leapfrog`), and ``pressure`` is
@@ -52,6 +52,7 @@ class Rates(eqx.Module):
         dBrhodt: d(B/rho)/dt (N, 3).
         denergydt: rate of ``particles.energy`` (N,).
         dalphadt, dalphaBdt, dalphaudt: switch rates (N,).
+        dpsidt: rate of the cleaning field psi/c_h (N,) (zeros without cleaning).
         dt: the largest stable time step from that evaluation (scalar),
             min(C_cour h / v_sig, C_force sqrt(h / |a|)).
     """
@@ -63,6 +64,11 @@ class Rates(eqx.Module):
     dalphaBdt: Array
     dalphaudt: Array
     dt: Array
+    dpsidt: Array = None
+
+    def __post_init__(self):
+        if self.dpsidt is None:  # rates stored before cleaning existed: zeros
+            self.dpsidt = jnp.zeros_like(self.denergydt)
 
     @classmethod
     def from_derivatives(cls, deriv: Derivatives) -> Rates:
@@ -70,12 +76,12 @@ class Rates(eqx.Module):
         return cls(
             dvdt=deriv.dvdt, dBrhodt=deriv.dBrhodt, denergydt=deriv.denergydt,
             dalphadt=deriv.dalphadt, dalphaBdt=deriv.dalphaBdt, dalphaudt=deriv.dalphaudt,
-            dt=deriv.dt,
+            dt=deriv.dt, dpsidt=deriv.dpsidt,
         )
 
 
 def kick(particles: Particles, rates: Rates, dt) -> Particles:
-    """v, Brho, energy and the alphas advanced by ``dt`` times ``rates`` (x unchanged)."""
+    """v, Brho, energy, the alphas and psi advanced by ``dt`` times ``rates`` (x unchanged)."""
     return dataclasses.replace(
         particles,
         v=particles.v + dt * rates.dvdt,
@@ -84,6 +90,7 @@ def kick(particles: Particles, rates: Rates, dt) -> Particles:
         alpha=particles.alpha + dt * rates.dalphadt,
         alpha_B=particles.alpha_B + dt * rates.dalphaBdt,
         alpha_u=particles.alpha_u + dt * rates.dalphaudt,
+        psi=particles.psi + dt * rates.dpsidt,
     )
 
 
@@ -158,7 +165,7 @@ class AbstractIntegrator(eqx.Module):
 class Leapfrog(AbstractIntegrator):
     """Kick-drift-kick leapfrog as in Phantom (second order, one evaluation per step).
 
-    With q any of v, Brho, energy, alpha, alpha_B, alpha_u and dq/dt their rates::
+    With q any of v, Brho, energy, alpha, alpha_B, alpha_u, psi and dq/dt their rates::
 
         q^(1/2) = q^n + dt/2 dq^n                  (kick)
         x^(n+1) = x^n + dt v^(1/2)                 (drift; wrapped)

@@ -7,9 +7,11 @@ Layout of a run file::
                                   output_every, output_times, problem_parameters, ...
     /snapshots/000000      attrs: time, step, neighbours (JSON capacity)
         x (N, ndim), v (N, 3), B (N, 3), m, rho, u, P, h, divB (N,)
-        Brho (N, 3), energy, alpha, alpha_B, alpha_u (N,), fixed (N,) bool   (restart)
-        rates/ dvdt (N, 3), dBrhodt (N, 3), denergydt, dalphadt, dalphaBdt, dalphaudt (N,),
-               dt ()                                      (the carried derivative: restart)
+        Brho (N, 3), energy, alpha, alpha_B, alpha_u, psi (N,), fixed (N,) bool   (restart)
+        rates/ dvdt (N, 3), dBrhodt (N, 3), denergydt, dalphadt, dalphaBdt, dalphaudt,
+               dpsidt (N,), dt ()                         (the carried derivative: restart)
+    (psi = the cleaning field psi/c_h and dpsidt are absent from files written before
+    divergence cleaning existed; readers take them as zeros)
     /diagnostics           one resizable dataset per time series (time, step, dt, dt_max,
                            energies, momentum (n, 3), ...)
 
@@ -64,8 +66,10 @@ __all__ = [
 # through the journal (readers of 2 read 1)
 SCHEMA_VERSION = 2
 
-_RATES = ("dvdt", "dBrhodt", "denergydt", "dalphadt", "dalphaBdt", "dalphaudt")
-_STATE = ("x", "v", "m", "Brho", "energy", "h", "rho", "alpha", "alpha_B", "alpha_u", "fixed")
+_RATES = ("dvdt", "dBrhodt", "denergydt", "dalphadt", "dalphaBdt", "dalphaudt", "dpsidt")
+_STATE = ("x", "v", "m", "Brho", "energy", "h", "rho", "alpha", "alpha_B", "alpha_u", "psi",
+          "fixed")
+_OPTIONAL = ("psi", "dpsidt")  # added with divergence cleaning: zeros when a file lacks them
 
 
 def _capacity_to_dict(cap) -> dict | None:
@@ -585,7 +589,7 @@ class RunData:
         attrs: root attributes (JSON ones decoded; ``config`` is a dict).
         snapshots: list of dicts, one per snapshot: ``time``, ``step``, ``neighbours``, the
             datasets (x, v, B, m, rho, u, P, h, divB, Brho, energy, alpha, alpha_B, alpha_u,
-            fixed) and ``rates`` (dict) if stored; only time/step if read without arrays.
+            psi, fixed) and ``rates`` (dict) if stored; only time/step if read without arrays.
         diagnostics: dict of numpy arrays (time series).
         unfinished: True if it was read from the journal of a run that has not finished
             (killed, or still running): `jspmhd.resume` continues it.
@@ -660,6 +664,7 @@ def _particles(s: dict, energy_variable: str) -> Particles:
         alpha_B=jnp.asarray(s["alpha_B"]), alpha_u=jnp.asarray(s["alpha_u"]),
         pressure=jnp.asarray(s["P"]), fixed=jnp.asarray(s["fixed"], bool),
         energy_variable=energy_variable,
+        psi=jnp.asarray(s["psi"]) if "psi" in s else None,  # older files: zeros
     )
 
 
@@ -700,7 +705,8 @@ def load_restart(path, index: int = -1) -> dict[str, Any]:
     s = read_snapshot(path, i)
     if "rates" not in s:
         raise ValueError(f"{path}: snapshot {i} has no stored rates; cannot restart from it")
-    rates = Rates(**{k: jnp.asarray(s["rates"][k]) for k in (*_RATES, "dt")})
+    rates = Rates(**{k: jnp.asarray(s["rates"][k]) for k in (*_RATES, "dt")
+                     if k in s["rates"] or k not in _OPTIONAL})
     return dict(
         particles=_particles(s, data.attrs.get("energy_variable", "total")),
         config=data.make_config(i), rates=rates, time=s["time"], step=s["step"],

@@ -30,6 +30,7 @@ from ._checks import OVERFLOW, checked
 from ._config import Config
 from ._pairs import as_columns, dot, gather_vector
 from ._state import Particles
+from .cleaning import cleaning_dissipation, cleaning_energy
 from .density import density_on_list, unconverged
 from .equations import (
     _UNCONVERGED,
@@ -48,6 +49,7 @@ __all__ = [
     "accelerations",
     "rates",
     "conservation_report",
+    "total_energy_rate",
 ]
 
 
@@ -155,18 +157,59 @@ def rates(particles: Particles, config: Config) -> dict[str, Array]:
     return {"dvdt": dvdt, "drhodt": drhodt, "dudt": dudt, "dedt": dedt, "dBrhodt": dBrhodt}
 
 
-def _state_energy(particles: Particles, config: Config, idx, x, v, Brho, energy):
-    """Total energy sum m (v^2/2 + u + B^2/2rho) as a function of the evolved variables."""
+def _state_energy(particles: Particles, config: Config, idx, x, v, Brho, energy, psi):
+    """Total energy sum m (v^2/2 + u + B^2/2rho) plus the cleaning energy
+    sum m psi^2/(2 rho) (psi = psi/c_h, `jspmhd.cleaning`) as a function of the evolved
+    variables."""
     p = eqx.tree_at(lambda q: (q.x, q.v, q.Brho, q.energy), particles, (x, v, Brho, energy))
     dens = density_on_list(x, p.m, idx, particles.h, config)[2]
     u = internal_energy(p, dens.rho)
     per = 0.5 * jnp.sum(v**2, -1) + u + 0.5 * dens.rho * jnp.sum(Brho**2, -1)
-    return jnp.sum(p.m * per)
+    return jnp.sum(p.m * per) + cleaning_energy(p.m, dens.rho, psi)
 
 
 def _relative(a, b):
     scale = jnp.max(jnp.abs(b))
     return jnp.max(jnp.abs(a - b)) / jnp.where(scale > 0, scale, 1.0)
+
+
+def _energy_rates(particles: Particles, config: Config, full) -> dict[str, Array]:
+    """d(E + E_psi)/dt by jax.jvp along the hand-coded rates ``full`` (a `Derivatives`), the
+    parabolic cleaning dissipation, both relative to ``scale`` (also returned)."""
+    out_ = {}
+    idx = full.neighbours.dense()
+    _, de_total = jax.jvp(
+        lambda x, v, brho, en, psi: _state_energy(particles, config, idx, x, v, brho, en, psi),
+        (particles.x, particles.v, particles.Brho, particles.energy, particles.psi),
+        (particles.v[:, : particles.ndim], full.dvdt, full.dBrhodt, full.denergydt,
+         full.dpsidt),
+    )
+    m = particles.m
+    escale = jnp.sum(m * jnp.abs(full.dudt)) + jnp.sum(
+        m * jnp.abs(jnp.sum(particles.v * full.dvdt, -1)))
+    if config.cleaning != "none":  # the magnetic-energy exchange of the cleaning term
+        B = particles.Brho * full.rho[:, None]
+        escale = escale + jnp.sum(m * jnp.abs(jnp.sum(B * full.dBrhodt, -1))) + jnp.sum(
+            m * jnp.abs(particles.psi * full.dpsidt) / full.rho)
+        out_["cleaning_decay"] = cleaning_dissipation(m, full.rho, particles.psi,
+                                                     full.dpsidt_decay) / escale
+    else:
+        out_["cleaning_decay"] = jnp.zeros((), escale.dtype)
+    out_["total_energy_rate"] = de_total / escale
+    return {**out_, "scale": escale}
+
+
+@eqx.filter_jit
+def total_energy_rate(particles: Particles, config: Config) -> dict[str, Array]:
+    """d(E + E_psi)/dt of the hand-coded rates by jax.jvp (E = sum m (v^2/2 + u + B^2/2rho),
+    E_psi = sum m (psi/c_h)^2/(2 rho), `jspmhd.cleaning`), every term of ``config`` on.
+
+    Returns a dict of scalars: ``total_energy_rate`` and ``cleaning_decay`` (the parabolic
+    dissipation, `jspmhd.cleaning.cleaning_dissipation`), both relative to ``scale`` =
+    sum m (|du/dt| + |v.dv/dt|) (+ sum m |B.d(B/rho)/dt| + sum m |psi dpsi/dt| / rho with
+    cleaning on). ``config.neighbours`` must be set.
+    """
+    return _energy_rates(particles, config, _derivatives(particles, config))
 
 
 @eqx.filter_jit
@@ -199,16 +242,9 @@ def _report_arrays(particles: Particles, config: Config) -> dict[str, Array]:
 
         out["rotation_invariance"] = jnp.abs(jax.jvp(rotated, (0.0,), (1.0,))[1]) / scale
     full = _derivatives(particles, config)
-    idx = full.neighbours.dense()
-    _, de_total = jax.jvp(
-        lambda x, v, brho, en: _state_energy(particles, config, idx, x, v, brho, en),
-        (particles.x, particles.v, particles.Brho, particles.energy),
-        (particles.v[:, : particles.ndim], full.dvdt, full.dBrhodt, full.denergydt),
-    )
+    out.update(_energy_rates(particles, config, full))
     m = particles.m
-    escale = jnp.sum(m * jnp.abs(full.dudt)) + jnp.sum(
-        m * jnp.abs(jnp.sum(particles.v * full.dvdt, -1)))
-    out["total_energy_rate"] = de_total / escale
+    escale = out.pop("scale")
     out["tensile_work"] = jnp.sum(m * jnp.sum(particles.v * full.dvdt_tensile, -1)) / escale
     out["momentum_rate"] = jnp.max(jnp.abs(jnp.sum(m[:, None] * full.dvdt, 0))) / jnp.sum(
         m[:, None] * jnp.abs(full.dvdt))
@@ -230,6 +266,10 @@ def conservation_report(particles: Particles, config: Config) -> dict[str, float
         total_energy_rate: d E_total/dt as a jax.jvp along the full hand-coded rates, relative
             to sum m (|du/dt| + |v.dv/dt|) (0 up to the tensile work, see next).
         tensile_work: sum m v . (dv/dt)_R, relative like the previous.
+        cleaning_decay: the parabolic cleaning dissipation sum m psi (dpsi/dt)_decay / rho
+            (<= 0; 0 without cleaning), relative like the previous. With cleaning on,
+            total_energy_rate includes the cleaning energy and the scale includes
+            sum m |B . d(B/rho)/dt| and |m psi (dpsi/dt) / rho|.
         momentum_rate: |sum m dv/dt| / sum m |dv/dt| with every term on.
         min_heating: the smallest viscous + resistive heating rate (>= 0).
     """

@@ -172,8 +172,9 @@ def plot_diagnostics(path, out=None):
     out = str(out) if out is not None else str(path).rsplit(".", 1)[0] + "_diagnostics.png"
     t = d["time"]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    for key in ("kinetic_energy", "thermal_energy", "magnetic_energy", "total_energy"):
-        if key in d:
+    for key in ("kinetic_energy", "thermal_energy", "magnetic_energy", "cleaning_energy",
+                "total_energy"):
+        if key in d and (key != "cleaning_energy" or np.any(d[key] != 0)):
             axes[0].plot(t, d[key], label=key.replace("_energy", ""))
     axes[0].set_ylabel("energy")
     axes[0].legend(fontsize=7)

@@ -716,8 +716,9 @@ def run(
     Returns:
         (final particles, diagnostics time series: dict of numpy arrays, one row per step plus
         the initial state: time, step, dt, dt_max, kinetic_energy, thermal_energy,
-        magnetic_energy, total_energy, momentum (n, 3), angular_momentum, B_integral,
-        divB_mean, divB_max). A resumed run returns the rows of the whole run (file + new).
+        magnetic_energy, cleaning_energy, total_energy, momentum (n, 3), angular_momentum,
+        B_integral, divB_mean, divB_max). A resumed run returns the rows of the whole run
+        (file + new).
     """
     from . import io as _io
 

@@ -238,7 +238,8 @@ def _zero_rates(particles: Particles) -> Rates:
     z = jnp.zeros_like
     return Rates(dvdt=z(particles.v), dBrhodt=z(particles.Brho), denergydt=z(particles.energy),
                  dalphadt=z(particles.alpha), dalphaBdt=z(particles.alpha_B),
-                 dalphaudt=z(particles.alpha_u), dt=jnp.zeros((), particles.x.dtype))
+                 dalphaudt=z(particles.alpha_u), dt=jnp.zeros((), particles.x.dtype),
+                 dpsidt=z(particles.psi))
 
 
 def evolve(
