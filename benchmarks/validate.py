@@ -13,9 +13,14 @@ Sections:
                 decrease per doubling.
   blast-wave    closest neighbour pair / h (target > 0.2) and the density-peak radius along and
                 across the field (grid solution 0.299 and 0.314; target within 1.5%).
-  orszag-tang   relative total-energy error at t = 0.5 (target <= 1e-3) and the density extrema
-                (grid solution rho in [0.0845, 0.4956]); the density L1 against the grid
-                solution needs that solution, which is not shipped.
+  orszag-tang   relative total-energy error at t = 0.5 (target <= 1e-3), the density extrema
+                (grid solution rho in [0.0845, 0.4956]) and the mean divergence error
+                h |div B| / |B| at t = 0.5; the density L1 against the grid solution needs
+                that solution, which is not shipped.
+  cleaning      divergence cleaning (Config.cleaning = "hyperbolic") against none: Orszag-Tang
+                energy error, density extrema and mean h |div B| / |B| at t = 0.5 (target: the
+                error >= 5x lower with cleaning), and the field loop's magnetic energy after
+                two crossings (t = 2) relative to the initial one.
 The 2D problems run with `jspmhd.problems.MHD_DEFAULTS` (Borve correction, shear resistive
 signal, R off) unless --paper-scheme is given (eps = 0.8, n = 5, no Borve term).
 """
@@ -31,7 +36,14 @@ import numpy as np
 
 import jspmhd
 from jspmhd.exact import mhd_riemann
-from jspmhd.problems import blast_wave, brio_wu, linear_wave, linear_wave_period, orszag_tang
+from jspmhd.problems import (
+    blast_wave,
+    brio_wu,
+    field_loop,
+    linear_wave,
+    linear_wave_period,
+    orszag_tang,
+)
 from jspmhd.problems.brio_wu import BRIO_WU_GAMMA, BRIO_WU_LEFT, BRIO_WU_RESOLUTION, BRIO_WU_RIGHT
 from jspmhd.simulation import run
 from jspmhd.validation import (
@@ -133,6 +145,12 @@ def blast_wave_section(quick):
         "ndspmhd 152 / 9.3 s")
 
 
+def _orszag_tang_figures(final, diag, c):
+    rho = np.asarray(final.rho)
+    return dict(dE=energy_error(diag), rho_min=float(rho.min()), rho_max=float(rho.max()),
+                divB=float(diag["divB_mean"][-1]), pair=closest_pair(final, c))
+
+
 def orszag_tang_section(quick, tensile_energy):
     n = 64 if quick else 128
     start = time.perf_counter()
@@ -149,11 +167,41 @@ def orszag_tang_section(quick, tensile_energy):
     row("orszag-tang", "rho min", f"{rho.min():.4f}", "grid 0.0845")
     row("orszag-tang", "rho max", f"{rho.max():.4f}", "grid 0.4956")
     row("orszag-tang", "closest pair / h", f"{closest_pair(final, c):.3f}")
+    row("orszag-tang", "mean h |div B| / |B| at t = 0.5", f"{diag['divB_mean'][-1]:.4f}")
     row("orszag-tang", "steps / wall time", f"{len(diag['time']) - 1} / {wall:.0f} s",
         "ndspmhd 480 / 26 s")
 
 
-SECTIONS = ("brio-wu", "linear-waves", "blast-wave", "orszag-tang")
+def cleaning_section(quick):
+    n = 64 if quick else 128
+    figs = {}
+    for cleaning in ("none", "hyperbolic"):
+        start = time.perf_counter()
+        p, c = orszag_tang(n, **{**SCHEME, "cleaning": cleaning})
+        final, diag = _run(p, c, 0.5)
+        figs[cleaning] = f = _orszag_tang_figures(final, diag, c)
+        wall = time.perf_counter() - start
+        label = f"({n}^2, cleaning {cleaning})"
+        row("cleaning", f"OT total-energy error {label}", f"{f['dE']:.2e}", "<= 1e-3",
+            f["dE"] <= 1e-3)
+        row("cleaning", "OT rho min / max", f"{f['rho_min']:.4f} / {f['rho_max']:.4f}",
+            "grid 0.0845 / 0.4956")
+        row("cleaning", "OT closest pair / h", f"{f['pair']:.3f}")
+        row("cleaning", "OT steps / wall time", f"{len(diag['time']) - 1} / {wall:.0f} s")
+    ratio = figs["none"]["divB"] / figs["hyperbolic"]["divB"]
+    row("cleaning", "OT mean h|div B|/|B|, none / clean",
+        f"{figs['none']['divB']:.4f} / {figs['hyperbolic']['divB']:.4f}", ">= 5x lower",
+        ratio >= 5)
+    n_loop = 32 if quick else 64
+    for cleaning in ("none", "hyperbolic"):
+        p, c = field_loop(n_loop, **{**SCHEME, "cleaning": cleaning})
+        final, diag = _run(p, c, 2.0)
+        emag = np.asarray(diag["magnetic_energy"])
+        row("cleaning", f"field loop E_mag(t=2)/E_mag(0) ({2 * n_loop}x{n_loop}, {cleaning})",
+            f"{emag[-1] / emag[0]:.4f}")
+
+
+SECTIONS = ("brio-wu", "linear-waves", "blast-wave", "orszag-tang", "cleaning")
 
 
 def main(argv=None):
@@ -165,9 +213,20 @@ def main(argv=None):
                     help="tensile_energy of the Orszag-Tang run (default: the config default)")
     ap.add_argument("--paper-scheme", action="store_true",
                     help="2D problems with the paper's R (eps 0.8, n 5) and no Borve term")
+    ap.add_argument("--set", action="append", default=[], metavar="key=value",
+                    help="a Config change for the 2D problems (repeatable), e.g. "
+                         "--set cleaning=hyperbolic --set cleaning_sigma=0.5")
     args = ap.parse_args(argv)
     if args.paper_scheme:
         SCHEME.update(PAPER_SCHEME)
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            ap.error(f"--set: expected key=value, got {item!r}")
+        try:
+            SCHEME[key] = float(value)
+        except ValueError:
+            SCHEME[key] = value
     only = [s.strip() for s in args.only.split(",") if s.strip()]
     unknown = set(only) - set(SECTIONS)
     if unknown:
@@ -181,6 +240,8 @@ def main(argv=None):
         blast_wave_section(args.quick)
     if "orszag-tang" in only:
         orszag_tang_section(args.quick, args.ot_tensile_energy)
+    if "cleaning" in only:
+        cleaning_section(args.quick)
     failed = [r for r in ROWS if r[4] == "NO"]
     print(f"\n{len(ROWS)} rows, {len(failed)} below target")
     return 0

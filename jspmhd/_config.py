@@ -34,6 +34,7 @@ TENSILE_ENERGY = ("paper", "conservative")
 RESISTIVITY_SIGNALS = ("fast", "shear")
 CHECKS = ("raise", "off")
 CLEANING = ("none", "hyperbolic")
+CLEANING_SPEEDS = ("local", "global")
 
 
 def _float(x):
@@ -87,8 +88,14 @@ class Config(eqx.Module):
             with psi/c_h evolved, Tricco, Price & Bate 2016, as in Phantom). Static.
         cleaning_sigma: the parabolic decay factor sigma, 1/tau = sigma c_h / h (1.0, as
             Phantom's psidecayfac); 0 turns the parabolic term off.
-        cleaning_overclean: c_h = cleaning_overclean times the particle's fast speed
-            sqrt(c^2 + v_A^2) (1.0, as Phantom's overcleanfac); it enters the time step.
+        cleaning_overclean: c_h = cleaning_overclean times the fast speed sqrt(c^2 + v_A^2)
+            (1.0, as Phantom's overcleanfac); it enters the time step.
+        cleaning_speed: ``"local"`` (c_h from each particle's own fast speed, TPB16) or
+            ``"global"`` (the largest fast speed of the free particles for all, TP12).
+            Static.
+        cleaning_heating: put the energy the parabolic term removes into u (heating
+            sigma c_h (psi/c_h)^2/(rho h) >= 0 per particle), so that E + E_psi is conserved
+            by the whole cleaning; False (Phantom): that energy leaves the system. Static.
         viscosity_beta: beta in the signal velocity v_sig = (c_a + c_b - beta v_ab.r)/2 (2).
         courant: C_cour of the time step (0.3); force_factor: C_force (0.25).
         energy_variable: ``"total"`` (e = v^2/2 + u + B^2/2rho, eq. 16) or ``"thermal"`` (u).
@@ -117,6 +124,8 @@ class Config(eqx.Module):
     cleaning: str = eqx.field(static=True, default="none")
     cleaning_sigma: Array = eqx.field(default=1.0, converter=_float)
     cleaning_overclean: Array = eqx.field(default=1.0, converter=_float)
+    cleaning_speed: str = eqx.field(static=True, default="local")
+    cleaning_heating: bool = eqx.field(static=True, default=False)
     viscosity: AbstractSwitch = eqx.field(default_factory=MorrisMonaghan)
     resistivity: AbstractSwitch = eqx.field(default_factory=TriccoPrice2013)
     conductivity: AbstractSwitch = eqx.field(default_factory=Price2008)
@@ -173,9 +182,12 @@ class Config(eqx.Module):
                              f"{RESISTIVITY_SIGNALS}")
         if self.cleaning not in CLEANING:
             raise ValueError(f"cleaning: got {self.cleaning!r}; allowed: {CLEANING}")
+        if self.cleaning_speed not in CLEANING_SPEEDS:
+            raise ValueError(f"cleaning_speed: got {self.cleaning_speed!r}; allowed: "
+                             f"{CLEANING_SPEEDS}")
         if self.checks not in CHECKS:
             raise ValueError(f"checks: got {self.checks!r}; allowed: {CHECKS}")
-        for name in ("borve_correction", "drift_fixed"):
+        for name in ("borve_correction", "drift_fixed", "cleaning_heating"):
             if not isinstance(getattr(self, name), bool | np.bool_):
                 raise ValueError(f"{name}: must be True or False, got {getattr(self, name)!r}")
         if not isinstance(self.kernel, AbstractKernel):

@@ -6,7 +6,8 @@ Phantom does it. ``Particles.psi`` holds psi_hat; psi_a = c_h,a psi_hat_a.
 
 Equations (grad-h form, coef_a = 1/(Omega_a rho_a^2), grad_a W_ab(h) = F_ab(h) r_hat_ab):
 
-    cleaning speed   c_h,a = f_over sqrt(c_a^2 + v_A,a^2)      (per particle, TPB16)
+    cleaning speed   c_h,a = f_over sqrt(c_a^2 + v_A,a^2)      (per particle, TPB16; or its
+                     maximum over the particles with ``Config.cleaning_speed="global"``)
     induction        d(B/rho)_a/dt += -G_a,
                      G_a = sum_b m_b [psi_a coef_a grad_a W_ab(h_a)
                                       + psi_b coef_b grad_a W_ab(h_b)]   (~ (grad psi)_a / rho_a;
@@ -18,6 +19,8 @@ Equations (grad-h form, coef_a = 1/(Omega_a rho_a^2), grad_a W_ab(h) = F_ab(h) r
                      (the "difference" divergence, `jspmhd.gradients`), and
                      (div v)_a = -(1/rho_a) d rho_a/dt of the density sum (exact continuity).
     energy variable  de_a/dt += B_a . (d(B/rho)_a/dt)_clean = -B_a . G_a  (u is unchanged)
+    heating (option) du_a/dt += sigma c_h,a psi_hat_a^2 / (rho_a h_a) >= 0, also in de_a/dt
+                     (``Config.cleaning_heating``: the parabolic loss goes into u)
 
 Cleaning energy (the form used everywhere here):
 
@@ -41,12 +44,14 @@ whose hyperbolic part is -sum_a m_a c_h,a psi_hat_a (div B)_a / rho_a = -sum_a m
 -sum_a m_a psi_hat_a^2 (div v)_a / (2 rho_a) cancels the density term exactly because
 (div v)_a = -(d rho_a/dt)/rho_a, and whose parabolic part is the dissipation
 
-    dE/dt|parabolic = -sum_a m_a sigma c_h,a psi_hat_a^2 / (rho_a h_a) <= 0.
+    dE/dt|parabolic = -sum_a m_a sigma c_h,a psi_hat_a^2 / (rho_a h_a) <= 0,
+
+which the optional heating returns to u exactly (then E + E_psi is conserved by all of it).
 
 Because psi_hat (not psi) is evolved, E_psi does not contain c_h: a c_h that varies in space
 and time needs no extra term (TPB16 sec. 3). Momentum is untouched (no force term).
 
-Why per particle and not a global c_h = max fast speed (TP12): the proof holds for any
+Why per particle by default and not a global c_h = max fast speed (TP12): the proof holds for any
 c_h,a, evolving psi/c_h is what TPB16 introduced so that c_h may vary in space and time, the
 time step already resolves each particle's own fast speed (c_h enters v_sig), and divergence
 errors then travel at the local wave speed and decay on the local time h/(sigma c_h,a)
@@ -67,9 +72,18 @@ __all__ = ["cleaning_speed", "cleaning_induction", "psi_rate", "cleaning_energy"
            "cleaning_dissipation"]
 
 
-def cleaning_speed(fast_speed: Array, overclean) -> Array:
-    """c_h,a = overclean * sqrt(c_a^2 + v_A,a^2), (N,) (TPB16; Phantom's overcleanfac)."""
-    return overclean * fast_speed
+def cleaning_speed(fast_speed: Array, overclean, kind: str = "local", free=None) -> Array:
+    """The cleaning speed c_h, (N,).
+
+    Args: fast_speed sqrt(c^2 + v_A^2), (N,); overclean (Phantom's overcleanfac, scalar);
+    kind: ``"local"``, c_h,a = overclean * fast_speed_a (TPB16), or ``"global"``, the
+    largest value over the ``free`` (N,) bool particles for all (TP12).
+    """
+    c_h = overclean * fast_speed
+    if kind == "global":
+        mask = jnp.ones(c_h.shape, bool) if free is None else free
+        c_h = jnp.broadcast_to(jnp.max(jnp.where(mask, c_h, 0.0)), c_h.shape)
+    return c_h
 
 
 def cleaning_induction(m_b, psi_a, psi_b, gradW_a, gradW_b, coef_a, coef_b) -> Array:

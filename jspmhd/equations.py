@@ -293,8 +293,8 @@ def _derivatives(particles: Particles, config: Config) -> Derivatives:
     alpha, alpha_B, alpha_u = alphas
     dalpha, dalpha_B, dalpha_u = rates
     cleaning = config.cleaning != "none"
-    c_h = (cleaning_speed(inputs.fast_speed, config.cleaning_overclean) if cleaning
-           else jnp.zeros_like(st["h"]))
+    c_h = (cleaning_speed(inputs.fast_speed, config.cleaning_overclean, config.cleaning_speed,
+                          ~particles.fixed) if cleaning else jnp.zeros_like(st["h"]))
     if cleaning:
         st = dict(st, psi=c_h * particles.psi)
     out = _force_pass(particles, config, st, alphas)
@@ -303,12 +303,16 @@ def _derivatives(particles: Particles, config: Config) -> Derivatives:
     dvdt, dBrhodt, dvdt_R, dudt, dedt = (out[k] for k in ("dvdt", "dBrhodt", "dvdt_R", "dudt",
                                                           "dedt"))
     drhodt = out["drhodt"]
-    denergydt = dedt if particles.energy_variable == "total" else dudt
+    dudt_dissipation = out["dudt_dissipation"]
     if cleaning:  # d(psi/c_h)/dt, div v from the continuity equation (jspmhd.cleaning)
         dpsidt, dpsidt_decay = psi_rate(particles.psi, c_h, grads.div_B, -drhodt / rho, h,
                                         config.cleaning_sigma)
+        if config.cleaning_heating:  # the parabolic loss of E_psi heats the gas
+            heat = -particles.psi * dpsidt_decay / rho
+            dudt, dedt, dudt_dissipation = dudt + heat, dedt + heat, dudt_dissipation + heat
     else:
         dpsidt = dpsidt_decay = jnp.zeros_like(h)
+    denergydt = dedt if particles.energy_variable == "total" else dudt
 
     # time step: C_cour h / max_b v_sig and C_force sqrt(h/|a|)
     vsig_max = jnp.maximum(out["vsig_max"], inputs.fast_speed)
@@ -330,7 +334,7 @@ def _derivatives(particles: Particles, config: Config) -> Derivatives:
         dudt=zero_fixed(dudt), drhodt=drhodt, dalphadt=zero_fixed(dalpha),
         dalphaBdt=zero_fixed(dalpha_B), dalphaudt=zero_fixed(dalpha_u),
         dpsidt=zero_fixed(dpsidt), dpsidt_decay=zero_fixed(dpsidt_decay), cleaning_speed=c_h,
-        dvdt_tensile=zero_fixed(dvdt_R), dudt_dissipation=zero_fixed(out["dudt_dissipation"]),
+        dvdt_tensile=zero_fixed(dvdt_R), dudt_dissipation=zero_fixed(dudt_dissipation),
         dudt_heating=zero_fixed(out["heating"]),
         h=h, rho=rho, omega=omega, pressure=P, sound_speed=c, u=u,
         alpha=alpha, alpha_B=alpha_B, alpha_u=alpha_u, gradients=grads, dt=dt,

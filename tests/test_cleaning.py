@@ -57,6 +57,19 @@ def test_hyperbolic_part_conserves_energy_and_parabolic_part_dissipates(state):
     assert abs(rates["total_energy_rate"] - rates["cleaning_decay"]) < TOL
 
 
+def test_heating_option_conserves_energy():
+    """cleaning_heating: the parabolic loss goes into u, so d(E + E_psi)/dt = 0 and the
+    heating is >= 0 particle by particle."""
+    p, cfg = random_state(2, seed=54)
+    p = _with_psi(p)
+    cfg = cfg.ideal().replace(cleaning="hyperbolic", cleaning_heating=True)
+    rates = _rate(p, cfg)
+    assert rates["cleaning_decay"] < -1e-2
+    assert abs(rates["total_energy_rate"]) < TOL
+    d = jspmhd.derivatives(p, cfg)
+    assert float(jnp.min(d.dudt_dissipation)) >= 0.0 and float(jnp.max(d.dudt_dissipation)) > 0
+
+
 def test_all_terms_on_energy_and_momentum(state):
     """With dissipation on as well, the only energy change is the parabolic one (the tensile
     correction off: its work is a separate, known source), and momentum is conserved."""
@@ -97,7 +110,9 @@ def test_off_by_default_and_time_step():
     d2 = jspmhd.derivatives(q, on)
     np.testing.assert_allclose(float(d2.dt), float(d0.dt), rtol=1e-14)  # c_h = c_f: no change
     d3 = jspmhd.derivatives(q, on.replace(cleaning_overclean=4.0))
-    assert float(d3.dt) < 0.5 * float(d0.dt)
+    np.testing.assert_allclose(d3.cleaning_speed, 4.0 * d2.cleaning_speed, rtol=1e-14)
+    bound = float(jnp.min(cfg.courant * d3.h / d3.cleaning_speed))
+    assert float(d3.dt) <= bound * (1 + 1e-12) and bound < float(d0.dt)
 
 
 def test_bad_settings_name_the_parameter():
