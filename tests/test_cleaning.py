@@ -113,6 +113,8 @@ def test_off_by_default_and_time_step():
     np.testing.assert_allclose(d3.cleaning_speed, 4.0 * d2.cleaning_speed, rtol=1e-14)
     bound = float(jnp.min(cfg.courant * d3.h / d3.cleaning_speed))
     assert float(d3.dt) <= bound * (1 + 1e-12) and bound < float(d0.dt)
+    d4 = jspmhd.derivatives(q, on.replace(cleaning_speed="global"))
+    np.testing.assert_array_equal(d4.cleaning_speed, jnp.max(d2.cleaning_speed))
 
 
 def test_bad_settings_name_the_parameter():
@@ -121,6 +123,8 @@ def test_bad_settings_name_the_parameter():
         jspmhd.Config(box=box, cleaning="parabolic")
     with pytest.raises(ValueError, match="cleaning_sigma"):
         jspmhd.Config(box=box).replace(cleaning_sigma=-1.0)
+    with pytest.raises(ValueError, match="cleaning_speed: got 'max'; allowed"):
+        jspmhd.Config(box=box, cleaning_speed="max")
     with pytest.raises(ValueError, match="cleaning_overclean"):
         jspmhd.Config(box=box).replace(cleaning_overclean=0.0)
 
