@@ -239,7 +239,7 @@ def _zero_rates(particles: Particles) -> Rates:
     return Rates(dvdt=z(particles.v), dBrhodt=z(particles.Brho), denergydt=z(particles.energy),
                  dalphadt=z(particles.alpha), dalphaBdt=z(particles.alpha_B),
                  dalphaudt=z(particles.alpha_u), dt=jnp.zeros((), particles.x.dtype),
-                 dlnrhodt=z(particles.rho))
+                 dlnrhodt=z(particles.rho), dpsidt=z(particles.psi))
 
 
 def evolve(
