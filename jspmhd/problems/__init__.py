@@ -10,6 +10,13 @@ from ._registry import (
 )
 from .blast_wave import blast_wave, blast_wave_3d
 from .brio_wu import brio_wu
+from .cp_alfven import (
+    cp_alfven,
+    cp_alfven_error,
+    cp_alfven_exact,
+    cp_alfven_geometry,
+    cp_alfven_period,
+)
 from .field_loop import field_loop
 from .linear_wave import linear_wave, linear_wave_period
 from .orszag_tang import orszag_tang
@@ -26,6 +33,11 @@ __all__ = [
     "blast_wave",
     "blast_wave_3d",
     "brio_wu",
+    "cp_alfven",
+    "cp_alfven_error",
+    "cp_alfven_exact",
+    "cp_alfven_geometry",
+    "cp_alfven_period",
     "field_loop",
     "linear_wave",
     "linear_wave_period",
