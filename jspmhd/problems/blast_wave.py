@@ -14,9 +14,10 @@ __all__ = ["blast_wave", "blast_wave_3d"]
 
 @register_problem(
     "blast-wave",
-    description="2D MHD blast wave, P = 1000 in r < 0.05, Bx = 10/sqrt(4 pi) (paper Fig. 2)",
+    description="MHD blast wave, P = 1000 in r < 0.05, Bx = 10/sqrt(4 pi) (paper Fig. 2); "
+    "2D, or a sphere in a periodic cube with --set ndim=3 (see blast-wave-3d)",
     t_end=0.02,
-    ndim=2,
+    ndim=None,
 )
 def blast_wave(
     resolution: int = 100,
@@ -42,7 +43,10 @@ def blast_wave(
         smoothing: width (in particle spacings) of a tanh smoothing of the pressure jump
             (0: sharp, as in the paper).
         ndim: 2 (the paper's) or 3 (a sphere of radius ``radius`` in the periodic cube
-            [-0.5, 0.5]^3, ``resolution``^3 particles).
+            [-0.5, 0.5]^3, ``resolution``^3 particles; ``jspmhd run blast-wave --set
+            ndim=3`` keeps the 2D defaults, radius 0.05 and 100^3 = 10^6 particles, so give
+            ``--resolution``; `blast_wave_3d` (``blast-wave-3d``) is the same problem with
+            3D defaults, 48^3 particles and radius 0.1).
         config: base `Config` (default: `MHD_DEFAULTS` on the seed defaults, total energy
             equation);
             **config_changes: passed to ``Config.replace``.

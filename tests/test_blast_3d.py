@@ -1,0 +1,99 @@
+"""The 3D MHD blast wave (``blast-wave --set ndim=3`` / ``blast-wave-3d``): symmetry, energy
+conservation and the field's imprint on the flow."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from jspmhd import validation
+from jspmhd.problems import get_problem
+from jspmhd.simulation import run
+
+
+def _blast(resolution, t_end, radius):
+    """Run ``blast-wave`` with ``ndim=3`` to ``t_end``; return (initial, final particles,
+    diagnostics)."""
+    p, c = get_problem("blast-wave").setup(resolution=resolution, ndim=3, radius=radius)
+    q, diag = run(p, c, t_end, progress=False, log=None)
+    return p, q, diag
+
+
+def _symmetry_errors(p, q, resolution):
+    """Largest differences between the final state and its images under the box's symmetries
+    that keep B = (B0, 0, 0): the reflections x -> -x, y -> -y, z -> -z and the swap y <-> z.
+    v is a polar vector; B is mapped so that the initial field is invariant (the equations
+    are even in B): B -> (Bx, -By, -Bz) for x -> -x, the reflection itself for y and z.
+    Returns dict name -> (x, v, B, rho) errors."""
+    x0 = np.asarray(p.x)
+    x, v, rho = np.asarray(q.x), np.asarray(q.v), np.asarray(q.rho)
+    B = np.asarray(q.Brho) * rho[:, None]
+    cell = np.round((x0 + 0.5) * resolution - 0.5).astype(int)
+    shape = (resolution,) * 3
+    where = np.empty(p.n, int)
+    where[np.ravel_multi_index(cell.T, shape)] = np.arange(p.n)
+    out = {}
+    maps = []
+    for a in range(3):
+        R = np.eye(3)
+        R[a, a] = -1.0
+        maps.append((f"reflect {'xyz'[a]}", lambda c, a=a: np.where(np.arange(3) == a,
+                                                                   resolution - 1 - c, c),
+                     R, R, -R if a == 0 else R))
+    S = np.eye(3)[[0, 2, 1]]
+    maps.append(("swap yz", lambda c: c[:, [0, 2, 1]], S, S, S))
+    for name, cmap, Rx, Rv, RB in maps:
+        j = where[np.ravel_multi_index(cmap(cell).T, shape)]
+        dx = (x[j] @ Rx.T - x + 0.5) % 1.0 - 0.5  # periodic cube [-0.5, 0.5)^3
+        out[name] = (np.max(np.abs(dx)), np.max(np.abs(v[j] @ Rv.T - v)),
+                     np.max(np.abs(B[j] @ RB.T - B)), np.max(np.abs(rho[j] - rho)))
+    return out
+
+
+def _along_across(q, resolution):
+    """Peak density and peak |v| on the x axis (along B) and the y axis (across B), and the
+    largest |x|, |y| of the shocked gas (P > 1.5)."""
+    x, v, rho, P = (np.asarray(a) for a in (q.x, q.v, q.rho, q.pressure))
+    d = 1.0 / resolution
+    res = {}
+    for a, name in ((0, "along"), (1, "across")):
+        on = np.all(np.abs(np.delete(x, a, axis=1)) < d, axis=1)
+        res[name] = (float(np.max(rho[on])), float(np.max(np.abs(v[on, a]))),
+                     float(np.max(np.abs(x[P > 1.5, a]))))
+    return res
+
+
+def test_blast_wave_ndim3_from_the_registry_is_symmetric():
+    """``blast-wave`` with ``ndim=3`` (the CLI's ``--set ndim=3``) at 10^3 for a few steps:
+    the state keeps the mirror symmetries of the setup to round-off."""
+    spec = get_problem("blast-wave")
+    assert spec.ndim is None and spec.parameters["ndim"] == 2
+    p, q, diag = _blast(10, 2e-3, 0.2)
+    assert q.x.shape == (1000, 3) and len(diag["time"]) > 3
+    assert float(np.max(np.abs(np.asarray(q.v)))) > 1.0  # it has moved
+    for name, errs in _symmetry_errors(p, q, 10).items():
+        assert max(errs) < 1e-10, (name, errs)
+
+
+@pytest.mark.slow
+def test_blast_wave_3d_64():
+    """64^3 particles (262 144) to the default t_end = 0.02, radius 0.1 (`blast_wave_3d`'s):
+
+    * mirror symmetry of the box (x, y, z reflections, y <-> z) to 1e-8 (measured 6e-14 at
+      24^3, 2e-14 at 16^3);
+    * total energy (total energy equation, Borve work kept in e) to 1e-3 (measured 1.1e-3 at
+      16^3, 4.6e-4 at 24^3, falling with resolution; 2D at 64^2: 2.3e-3);
+    * the field channels the flow: along B the peak speed is at least 5% above that across B
+      and the density peak higher (measured 1.11 and 1.235 / 1.210 at 16^3, 1.12 and 1.709 /
+      1.600 at 24^3; 2D at 64^2: 1.11, 3.59 / 2.70), while the outer (fast) shock is almost
+      round: the shocked gas reaches as far along as across B to 5% (measured 0.998 and 0.997
+      at 16^3 and 24^3; 2D 0.967).
+    """
+    p, q, diag = _blast(64, 0.02, 0.1)
+    for name, errs in _symmetry_errors(p, q, 64).items():
+        assert max(errs) < 1e-8, (name, errs)
+    assert validation.energy_error(diag) < 1e-3
+    m = _along_across(q, 64)
+    (rho_par, v_par, r_par), (rho_perp, v_perp, r_perp) = m["along"], m["across"]
+    assert v_par > 1.05 * v_perp and rho_par > rho_perp, m
+    assert abs(r_par / r_perp - 1.0) < 0.05, m
