@@ -11,6 +11,11 @@ Sections:
   linear-waves  fast / slow / Alfven waves in 1D, dissipation off (Config.ideal()), L1 error
                 after one period at 32, 64, 128, 256 particles per wavelength; target: >= 3.5x
                 decrease per doubling.
+  cp-alfven     circularly polarised Alfven wave (Toth 2000), dissipation off, L1 error of
+                B_perp after one period at 8, 16, 32 particles per wavelength: 1D, 2D (cubic
+                spline and quintic), 3D (cubic and quintic; left out with --quick, which stops
+                at 16);
+                targets: >= 3.5x per doubling in 1D/2D, >= 3x in 3D.
   blast-wave    closest neighbour pair / h (target > 0.2) and the density-peak radius along and
                 across the field (grid solution 0.299 and 0.314; target within 1.5%).
   orszag-tang   relative total-energy error at t = 0.5 (target <= 1e-3) and the density extrema
@@ -31,7 +36,15 @@ import numpy as np
 
 import jspmhd
 from jspmhd.exact import mhd_riemann
-from jspmhd.problems import blast_wave, brio_wu, linear_wave, linear_wave_period, orszag_tang
+from jspmhd.problems import (
+    blast_wave,
+    brio_wu,
+    cp_alfven,
+    cp_alfven_error,
+    linear_wave,
+    linear_wave_period,
+    orszag_tang,
+)
 from jspmhd.problems.brio_wu import BRIO_WU_GAMMA, BRIO_WU_LEFT, BRIO_WU_RESOLUTION, BRIO_WU_RIGHT
 from jspmhd.simulation import run
 from jspmhd.validation import (
@@ -109,6 +122,30 @@ def linear_wave_section(quick):
             prev = err
 
 
+def cp_alfven_section(quick):
+    resolutions = (8, 16) if quick else (8, 16, 32)
+    base = jspmhd.Config(box=jspmhd.Box([0.0], [1.0])).ideal()
+    cases = [(1, "cubic", 3.5), (2, "cubic", 3.5), (2, "quintic", 3.5)]
+    if not quick:
+        cases += [(3, "cubic", 3.0), (3, "quintic", 3.0)]
+    for ndim, kernel, target in cases:
+        prev = None
+        for n in resolutions:
+            start = time.perf_counter()
+            p, c = cp_alfven(n, ndim=ndim, config=base, kernel=kernel)
+            final, _ = _run(p, c, 1.0)
+            err = cp_alfven_error(final, 1.0)["B_perp"]
+            label = f"{ndim}D {kernel}, N = {n}"
+            wall = f"{time.perf_counter() - start:.0f} s"
+            if prev is None:
+                row("cp-alfven", f"{label} ({wall})", f"{err:.3e}")
+            else:
+                ratio = prev / err
+                row("cp-alfven", f"{label} (ratio {ratio:.2f}, {wall})", f"{err:.3e}",
+                    f">= {target}x per doubling", ratio >= target)
+            prev = err
+
+
 PAPER_SCHEME = {"tensile_eps": 0.8, "tensile_n": 5.0, "borve_correction": False,
                 "resistivity_signal": "fast"}
 SCHEME: dict = {}
@@ -153,7 +190,7 @@ def orszag_tang_section(quick, tensile_energy):
         "ndspmhd 480 / 26 s")
 
 
-SECTIONS = ("brio-wu", "linear-waves", "blast-wave", "orszag-tang")
+SECTIONS = ("brio-wu", "linear-waves", "cp-alfven", "blast-wave", "orszag-tang")
 
 
 def main(argv=None):
@@ -177,6 +214,8 @@ def main(argv=None):
         brio_wu_section(args.quick)
     if "linear-waves" in only:
         linear_wave_section(args.quick)
+    if "cp-alfven" in only:
+        cp_alfven_section(args.quick)
     if "blast-wave" in only:
         blast_wave_section(args.quick)
     if "orszag-tang" in only:

@@ -149,8 +149,13 @@ def test_converges_at_second_order_2d():
 @pytest.mark.slow
 def test_converges_at_second_order_3d():
     """3D (Gardiner & Stone 2008 box, 3456 / 27648 / 221184 particles), one period,
-    8 -> 16 -> 32 particles per wavelength, cubic spline: ratio >= 3 (measured: 4.15 from 8
-    to 16)."""
-    errors = [_errors(3, n, 1.0) for n in (8, 16, 32)]
+    8 -> 16 -> 32 particles per wavelength, quintic kernel: ratio >= 3 (measured: 3.74 from 8
+    to 16, the residual beside a phase error down at 1.1e-4; 16 -> 32 not measured yet: about
+    an hour on a CPU).
+
+    The cubic spline gives 4.15 from 8 to 16, but its lattice-shear floor (as in 2D, 3.5e-3 at
+    16) predicts about 3.0 from 16 to 32, at the target's edge.
+    """
+    errors = [_errors(3, n, 1.0, kernel="quintic") for n in (8, 16, 32)]
     for key in ("B_perp", "v_perp"):
         assert min(_ratios(errors, key)) >= 3.0, (key, errors)
