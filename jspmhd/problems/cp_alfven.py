@@ -176,8 +176,9 @@ def cp_alfven(
 
     Args:
         resolution: particles (lattice spacings) per wavelength, >= 8 (32). Particle
-            numbers: 1D ``resolution``; 2D about 1.12 ``resolution``^2 (18 x 9 at 8);
-            3D 1.5^3 x 2 ``resolution``^3 (24 x 12 x 12 = 3456 at 8, 96 x 48 x 48 at 32).
+            numbers (the box volume times ``resolution``^ndim): 1D ``resolution``; 2D
+            about 2.5 ``resolution``^2 (18 x 9 at 8); 3D 6.75 ``resolution``^3
+            (24 x 12 x 12 = 3456 at 8, 96 x 48 x 48 = 221 184 at 32).
         ndim: 1, 2 or 3.
         amplitude: A, the magnitude of the transverse field (0.1).
         rho0, P0, B_par: background density, pressure and parallel field (1, 0.1, 1).
