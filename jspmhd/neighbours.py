@@ -96,6 +96,9 @@ def _word_dtype():
 # stencil tables up to this many entries are embedded as constants (faster to compile),
 # larger ones computed in the graph
 _MAX_CONSTANT = 2**18
+# the distance test of the build runs in blocks of rows above this many (particle, candidate)
+# entries, so that its temporaries stay bounded (crowded cells in 3D: tens of GB otherwise)
+_MAX_TEST_ENTRIES = 2**24
 # up to this many hit words per particle, slots find their word by unrolled selects
 _UNROLL_WORDS = 12
 
@@ -457,26 +460,49 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         (cand_x, cand_r, cand_id, xs, rs), n_cand[0] >= 0
     )
 
-    # 3. distances, particles in sorted order against their cell's candidates: (N, n_slots)
-    r2 = 0.0
-    for d in range(ndim):
-        diff = xs[d][:n, None] - cand_x[d][cell_s]
-        if box.periodic[d]:
-            diff = _min_image(diff, box.size[d])
-        r2 = r2 + diff * diff
+    # 3. distances, particles in sorted order against their cell's candidates: (N, n_slots),
+    #    packed into hit words (N, n_words); in blocks of rows where (N, n_slots) is large
     # the particle itself is candidate t_self of its own cell (the centre stencil cell)
     t_self = sten_begin[cell_s, n_sten // 2] + iota - start[cell_s]
-    hit = (r2 < jnp.maximum(rs[:n, None], cand_r[cell_s])) & (tt != t_self[:, None])
-    # pack into 64-bit words: chunks of <= 32 bits, then per_word chunks per word
-    hit = hit.reshape(n, n_slots // chunk, chunk)
     wd = _word_dtype()
     shifts = jnp.left_shift(wd(1), jnp.arange(chunk, dtype=wd))
-    pieces = jnp.sum(jnp.where(hit, shifts, wd(0)), axis=-1, dtype=wd)
     per_word = bits // chunk
-    pieces = pieces.reshape(n, n_words, per_word)
-    words = pieces[..., 0]
-    for q in range(1, per_word):
-        words = words | (pieces[..., q] << wd(q * chunk))
+
+    def hit_words(own_x, own_r, own_cell, own_t):
+        """Hit words (R, n_words) of R sorted particles against their cells' candidates."""
+        rows = own_cell.shape[0]
+        r2 = 0.0
+        for d in range(ndim):
+            diff = own_x[d][:, None] - cand_x[d][own_cell]
+            if box.periodic[d]:
+                diff = _min_image(diff, box.size[d])
+            r2 = r2 + diff * diff
+        hit = (r2 < jnp.maximum(own_r[:, None], cand_r[own_cell])) & (tt != own_t[:, None])
+        # pack into 64-bit words: chunks of <= 32 bits, then per_word chunks per word
+        hit = hit.reshape(rows, n_slots // chunk, chunk)
+        pieces = jnp.sum(jnp.where(hit, shifts, wd(0)), axis=-1, dtype=wd)
+        pieces = pieces.reshape(rows, n_words, per_word)
+        out = pieces[..., 0]
+        for q in range(1, per_word):
+            out = out | (pieces[..., q] << wd(q * chunk))
+        return out
+
+    own = ([xs[d][:n] for d in range(ndim)], rs[:n], cell_s, t_self)
+    n_blocks = -(-n * n_slots // _MAX_TEST_ENTRIES)
+    if n_blocks <= 1:
+        words = hit_words(*own)
+    else:  # bounded memory: the (rows, n_slots) temporaries of one block at a time
+        size = -(-n // n_blocks)
+        pad = n_blocks * size - n
+
+        def split(a, fill):
+            a = jnp.concatenate([a, jnp.full((pad,), fill, a.dtype)])
+            return a.reshape(n_blocks, size)
+
+        # padding rows: at infinity with radius 0 in the empty cell m (no hits)
+        blocks = ([split(c, jnp.inf) for c in own[0]], split(own[1], 0.0),
+                  split(own[2], m), split(own[3], -1))
+        words = jax.lax.map(lambda b: hit_words(*b), blocks).reshape(-1, n_words)[:n]
 
     # 4. per particle (original order): compaction of the hit bits into K slots, and of the
     #    rows with more than K neighbours into the tail rows
@@ -508,7 +534,26 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         ids = cand_id.reshape(-1)[rows_cell[:, None] * n_slots + flat]
         return jnp.where(kk < rows_incl[:, -1:], ids, n).astype(jnp.int32)
 
-    idx = compact(words, pop, incl, cell, 0, k_max)
+    def compact_rows(rows_words, rows_pop, rows_incl, rows_cell, first, width):
+        """`compact`, in blocks of rows where its (rows, width, n_words) search is large."""
+        r = rows_words.shape[0]
+        n_blocks = 1
+        if n_words > _UNROLL_WORDS:
+            n_blocks = min(r, -(-r * width * n_words // _MAX_TEST_ENTRIES))
+        if n_blocks <= 1:
+            return compact(rows_words, rows_pop, rows_incl, rows_cell, first, width)
+        size = -(-r // n_blocks)
+        pad = n_blocks * size - r
+
+        def split(a):  # padding rows: no hits (all-zero words and counts), cell 0
+            a = jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)])
+            return a.reshape((n_blocks, size) + a.shape[1:])
+
+        out = jax.lax.map(lambda b: compact(*b, first, width),
+                          tuple(split(a) for a in (rows_words, rows_pop, rows_incl, rows_cell)))
+        return out.reshape(n_blocks * size, width)[:r]
+
+    idx = compact_rows(words, pop, incl, cell, 0, k_max)
     m_tail, k_tail = capacity.tail_rows, capacity.tail_neighbours
     heavy = total > k_max
     n_heavy = jnp.sum(heavy, dtype=jnp.int32)
@@ -516,7 +561,8 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         # the first tail_rows particles with more than max_neighbours neighbours, in order
         tail_ids = jnp.nonzero(heavy, size=m_tail, fill_value=n)[0].astype(jnp.int32)
         safe = jnp.minimum(tail_ids, n - 1)
-        tail_idx = compact(words[safe], pop[safe], incl[safe], cell[safe], k_max, k_tail)
+        tail_idx = compact_rows(words[safe], pop[safe], incl[safe], cell[safe], k_max,
+                                k_tail)
         tail_idx = jnp.where((tail_ids < n)[:, None], tail_idx, n)
     else:
         tail_ids = jnp.zeros((0,), jnp.int32)

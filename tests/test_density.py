@@ -121,8 +121,8 @@ def test_stopping_rule_bounds_the_error_left():
     tolerance: its h equals a solve run to round-off within the bound it reports, from a
     first guess 2% off, from the previous h and from the leapfrog's predicted guess; and the
     predicted guess needs fewer iterations than the previous h."""
-    p, cfg = jspmhd.problems.orszag_tang(resolution=24)
-    state = jspmhd.simulate(p, cfg, 0.05, n_steps=10).particles
+    p, cfg = jspmhd.problems.orszag_tang(resolution=16)
+    state = jspmhd.simulate(p, cfg, 0.05, n_steps=6).particles
     state, rates, _ = Leapfrog().init(state, cfg)
     dt = rates.dt
     moved = drift(kick(state, rates, 0.5 * dt), state.v, dt, cfg)

@@ -369,3 +369,21 @@ def test_matches_brute_force_with_x64_off():
         assert got == row_sets(ref)
     finally:
         jax.config.update("jax_enable_x64", previous)
+
+
+@pytest.mark.parametrize("unroll", [12, 0])
+@pytest.mark.parametrize("ndim,periodic,dist,n", [CASES[4], CASES[7]])
+def test_blocked_distance_test_equals_dense(ndim, periodic, dist, n, unroll, monkeypatch):
+    """Where (particles x candidates) is large the build tests distances, and compacts rows
+    of many hit words, in blocks of rows (bounded memory): forced here at a small size, it
+    gives the dense build's list bitwise, and brute force's sets."""
+    x, h, box = make_case(ndim, periodic, dist, n, seed=ndim * 10 + len(dist))
+    nl = nb.allocate(x, h, box, support=SUPPORT)
+    build_fresh = jax.jit(nb.build.__wrapped__, static_argnums=0)  # traced anew
+    monkeypatch.setattr(nb, "_MAX_TEST_ENTRIES", 997)  # many blocks, the last one padded
+    monkeypatch.setattr(nb, "_UNROLL_WORDS", unroll)  # 0: the searched (blocked) compaction
+    blocked = build_fresh(nl.capacity, x, h, box)
+    for name in ("idx", "count", "tail_ids", "tail_idx", "overflow", "max_count"):
+        np.testing.assert_array_equal(np.asarray(getattr(blocked, name)),
+                                      np.asarray(getattr(nl, name)), err_msg=name)
+    assert_matches_brute_force(blocked, x, h, box)
