@@ -76,24 +76,32 @@ def test_blast_wave_ndim3_from_the_registry_is_symmetric():
 
 
 @pytest.mark.slow
-def test_blast_wave_3d_64():
-    """64^3 particles (262 144) to the default t_end = 0.02, radius 0.1 (`blast_wave_3d`'s):
+@pytest.mark.parametrize("resolution", [32, 64])
+def test_blast_wave_3d_validation(resolution):
+    """``resolution``^3 particles (32^3 = 32 768; 64^3 = 262 144, the validation size) to the
+    default t_end = 0.02, radius 0.1 (`blast_wave_3d`'s):
 
-    * mirror symmetry of the box (x, y, z reflections, y <-> z) to 1e-8 (measured 6e-14 at
-      24^3, 2e-14 at 16^3);
-    * total energy (total energy equation, Borve work kept in e) to 1e-3 (measured 1.1e-3 at
-      16^3, 4.6e-4 at 24^3, falling with resolution; 2D at 64^2: 2.3e-3);
+    * mirror symmetry of the box (x, y, z reflections, y <-> z) to 1e-8 (measured 2e-14,
+      6e-14, 1e-13 at 16^3, 24^3, 32^3);
+    * total energy (total energy equation, Borve work kept in e) to 1e-3 (measured 1.1e-3,
+      4.6e-4, 2.5e-4 at 16^3, 24^3, 32^3; 2D at 64^2: 2.3e-3);
     * the field channels the flow: along B the peak speed is at least 5% above that across B
-      and the density peak higher (measured 1.11 and 1.235 / 1.210 at 16^3, 1.12 and 1.709 /
-      1.600 at 24^3; 2D at 64^2: 1.11, 3.59 / 2.70), while the outer (fast) shock is almost
-      round: the shocked gas reaches as far along as across B to 5% (measured 0.998 and 0.997
-      at 16^3 and 24^3; 2D 0.967).
+      and the density peak higher (measured 1.11, 1.12, 1.10 and density 1.235 / 1.210,
+      1.709 / 1.600, 2.103 / 1.843 at 16^3, 24^3, 32^3; 2D at 64^2: 1.11, 3.59 / 2.70), while
+      the outer (fast) shock is almost round: the shocked gas (P > 1.5) reaches as far along
+      as across B to 5% (measured 0.998, 0.997, 0.997; 2D 0.967).
+
+    32^3 runs in 150 s on two CPU cores (44 steps). 64^3 does not finish there yet: the
+    neighbour list's cells are as wide as the largest h (in the evacuated hot bubble), so its
+    re-allocation during the run asks for 51 GB of candidate slots (N x 27 cells x the
+    occupancy); it needs the neighbour-list rework (per-particle search widths) or a larger
+    accelerator.
     """
-    p, q, diag = _blast(64, 0.02, 0.1)
-    for name, errs in _symmetry_errors(p, q, 64).items():
+    p, q, diag = _blast(resolution, 0.02, 0.1)
+    for name, errs in _symmetry_errors(p, q, resolution).items():
         assert max(errs) < 1e-8, (name, errs)
     assert validation.energy_error(diag) < 1e-3
-    m = _along_across(q, 64)
+    m = _along_across(q, resolution)
     (rho_par, v_par, r_par), (rho_perp, v_perp, r_perp) = m["along"], m["across"]
     assert v_par > 1.05 * v_perp and rho_par > rho_perp, m
     assert abs(r_par / r_perp - 1.0) < 0.05, m
