@@ -94,8 +94,8 @@ def test_blast_wave_3d_validation(resolution):
     32^3 runs in 150 s on two CPU cores (44 steps). 64^3 does not finish there yet: the
     neighbour list's cells are as wide as the largest h (in the evacuated hot bubble), so its
     re-allocation during the run asks for 51 GB of candidate slots (N x 27 cells x the
-    occupancy); it needs the neighbour-list rework (per-particle search widths) or a larger
-    accelerator.
+    occupancy; 26 GB at 48^3, `blast_wave_3d`'s default size, which fails on a 23 GB machine
+    too); it needs the neighbour-list rework (per-particle search widths) or more memory.
     """
     p, q, diag = _blast(resolution, 0.02, 0.1)
     for name, errs in _symmetry_errors(p, q, resolution).items():
