@@ -91,11 +91,12 @@ def test_blast_wave_3d_validation(resolution):
       the outer (fast) shock is almost round: the shocked gas (P > 1.5) reaches as far along
       as across B to 5% (measured 0.998, 0.997, 0.997; 2D 0.967).
 
-    32^3 runs in 150 s on two CPU cores (44 steps). 64^3 does not finish there yet: the
-    neighbour list's cells are as wide as the largest h (in the evacuated hot bubble), so its
-    re-allocation during the run asks for 51 GB of candidate slots (N x 27 cells x the
-    occupancy; 26 GB at 48^3, `blast_wave_3d`'s default size, which fails on a 23 GB machine
-    too); it needs the neighbour-list rework (per-particle search widths) or more memory.
+    32^3 runs in 150 s on two CPU cores (44 steps). The neighbour list's cells are as wide as
+    the largest h (in the evacuated hot bubble), so after its re-allocation every particle
+    tests ~27 x 500 candidates: the build used to ask for 51 GB at 64^3 (26 GB at 48^3,
+    `blast_wave_3d`'s default size) and ran out of memory; its distance test now runs in
+    blocks of rows (48^3 past the re-allocation: 2 GB resident, ~7 s per step), so 64^3 fits
+    but takes of the order of half an hour here (not re-run since).
     """
     p, q, diag = _blast(resolution, 0.02, 0.1)
     for name, errs in _symmetry_errors(p, q, resolution).items():
