@@ -374,6 +374,26 @@ def _overflow_geometry(capacity: NeighbourCapacity, box: Box, max_radius):
     return bad
 
 
+def _in_row_blocks(fn, rows, fills, n_blocks: int):
+    """``fn(*rows)`` for a pytree ``rows`` of arrays with a leading axis R: at once if
+    ``n_blocks <= 1``, else in a ``lax.map`` over ``n_blocks`` blocks of rows (bounded
+    temporaries), the rows padded to a whole number of blocks with ``fills`` (a matching
+    pytree of scalars; padding rows must be harmless to ``fn``) and its (R, ...) output
+    trimmed back to R rows."""
+    r = jax.tree.leaves(rows)[0].shape[0]
+    if n_blocks <= 1:
+        return fn(*rows)
+    size = -(-r // n_blocks)
+    pad = n_blocks * size - r
+
+    def split(a, fill):
+        a = jnp.concatenate([a, jnp.full((pad,) + a.shape[1:], fill, a.dtype)])
+        return a.reshape((n_blocks, size) + a.shape[1:])
+
+    out = jax.lax.map(lambda b: fn(*b), jax.tree.map(split, rows, fills))
+    return jax.tree.map(lambda a: a.reshape((n_blocks * size,) + a.shape[2:])[:r], out)
+
+
 # --------------------------------------------------------------------------------------
 # building
 
@@ -488,21 +508,9 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         return out
 
     own = ([xs[d][:n] for d in range(ndim)], rs[:n], cell_s, t_self)
-    n_blocks = -(-n * n_slots // _MAX_TEST_ENTRIES)
-    if n_blocks <= 1:
-        words = hit_words(*own)
-    else:  # bounded memory: the (rows, n_slots) temporaries of one block at a time
-        size = -(-n // n_blocks)
-        pad = n_blocks * size - n
-
-        def split(a, fill):
-            a = jnp.concatenate([a, jnp.full((pad,), fill, a.dtype)])
-            return a.reshape(n_blocks, size)
-
-        # padding rows: at infinity with radius 0 in the empty cell m (no hits)
-        blocks = ([split(c, jnp.inf) for c in own[0]], split(own[1], 0.0),
-                  split(own[2], m), split(own[3], -1))
-        words = jax.lax.map(lambda b: hit_words(*b), blocks).reshape(-1, n_words)[:n]
+    # padding rows: at infinity with radius 0 in the empty cell m (no hits)
+    words = _in_row_blocks(hit_words, own, ([jnp.inf] * ndim, 0.0, m, -1),
+                           -(-n * n_slots // _MAX_TEST_ENTRIES))
 
     # 4. per particle (original order): compaction of the hit bits into K slots, and of the
     #    rows with more than K neighbours into the tail rows
@@ -540,18 +548,10 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         n_blocks = 1
         if n_words > _UNROLL_WORDS:
             n_blocks = min(r, -(-r * width * n_words // _MAX_TEST_ENTRIES))
-        if n_blocks <= 1:
-            return compact(rows_words, rows_pop, rows_incl, rows_cell, first, width)
-        size = -(-r // n_blocks)
-        pad = n_blocks * size - r
-
-        def split(a):  # padding rows: no hits (all-zero words and counts), cell 0
-            a = jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)])
-            return a.reshape((n_blocks, size) + a.shape[1:])
-
-        out = jax.lax.map(lambda b: compact(*b, first, width),
-                          tuple(split(a) for a in (rows_words, rows_pop, rows_incl, rows_cell)))
-        return out.reshape(n_blocks * size, width)[:r]
+        # padding rows: no hits (all-zero words and counts), cell 0
+        return _in_row_blocks(lambda *rows: compact(*rows, first, width),
+                              (rows_words, rows_pop, rows_incl, rows_cell), (0, 0, 0, 0),
+                              n_blocks)
 
     idx = compact_rows(words, pop, incl, cell, 0, k_max)
     m_tail, k_tail = capacity.tail_rows, capacity.tail_neighbours

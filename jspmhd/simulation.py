@@ -572,7 +572,7 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
     (never smaller than before). Returns (config, new capacity)."""
     cap = config.neighbours
     box = config.box
-    p, fallback = carry.particles, fallback
+    p = carry.particles
     if jax.process_count() > 1:  # every process sizes the buffers from the whole state
         from .sharding import to_host
 
