@@ -108,15 +108,29 @@ def internal_energy(particles: Particles, rho: Array) -> Array:
 
 def _with_rebuild(particles, config, nlist, attempt):
     """``attempt(nlist, h0)``, and once more on a list rebuilt for its h (inside
-    ``lax.cond``) if h outgrew the skin; attempt returns a tuple whose last entry is the
-    `DensityResult`."""
+    ``lax.cond``) if h outgrew the skin; attempt returns a tuple whose first entry is the
+    list and whose last is the `DensityResult`. If h still outgrows the skin of the rebuilt
+    list, that list is marked ``overflow`` (the step is not taken) and its ``max_h_growth``
+    tells the host to widen the skin."""
     first = attempt(nlist, particles.h)
 
     def rebuild(state):
         h = jax.lax.stop_gradient(state[-1].h)
         return attempt(_nb.build(config.neighbours, particles.x, h, config.box), h)
 
-    return jax.lax.cond(first[-1].info[2] > 0, rebuild, lambda s: s, first)
+    def keep(state):
+        return state
+
+    # the h each list was built for, to measure the solve's growth beyond it
+    out, h_built = jax.lax.cond(first[-1].info[2] > 0,
+                                lambda s: (rebuild(s), jax.lax.stop_gradient(s[-1].h)),
+                                lambda s: (keep(s), particles.h), first)
+    dens = out[-1]
+    growth = jnp.max(jax.lax.stop_gradient(dens.h) / h_built) - 1.0
+    nl = out[0]
+    nl = eqx.tree_at(lambda n: (n.overflow, n.max_h_growth), nl,
+                     (nl.overflow | (dens.info[2] > 0), growth.astype(nl.max_h_growth.dtype)))
+    return (nl,) + tuple(out[1:])
 
 
 def solve_state_density(

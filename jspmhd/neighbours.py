@@ -72,6 +72,7 @@ __all__ = [
     "NeighbourList",
     "allocate",
     "brute_force",
+    "candidates_per_particle",
     "size",
     "build",
     "reallocate",
@@ -82,6 +83,14 @@ __all__ = [
 # factor of the cell width is treated as too large, so that rounding in the binning can never
 # separate two neighbours by more than one cell.
 _WIDTH_TOL = 1e-9
+#: The default relative skin of the search radius. The list is rebuilt at every evaluation,
+#: for the h predicted from dlnrho/dt, so the skin only has to hold the h solve's change from
+#: that prediction (at most 1.9% measured on Brio-Wu, Orszag-Tang and the blast wave; one
+#: rebuild inside the evaluation covers (1 + skin)^2, and a run whose h outgrows even that
+#: gets a wider skin from the host). Pairs in the skin cost work in every pair pass but add
+#: nothing (the kernel is zero there): 0.03 instead of 0.1 cuts the slots per particle by
+#: 14% on Orszag-Tang 128^2 and the blast wave and by 33% on Brio-Wu.
+DEFAULT_SKIN = 0.03
 _WORD_BITS = 64
 
 
@@ -124,6 +133,18 @@ class NeighbourCapacity(eqx.Module):
             so that ``max_neighbours`` can follow the typical count (a high percentile) and a
             few crowded particles do not make every row wide.
         tail_neighbours: the slots of each tail row.
+        coarse_cells_per_axis: None (default: one grid), or a second, coarser grid whose
+            cells are wider than the largest search radius. Then particles whose search
+            radius reaches past a cell of ``cells_per_axis`` (the fine grid) are "wide":
+            the fine grid's candidate lists leave them out, every particle also tests the
+            wide particles of its coarse cell's stencil, and the wide particles' own rows
+            are searched against every particle of their coarse stencil. The fine cells then
+            follow the typical h, and a few particles with large h (a hot, rarefied region)
+            do not make every particle test the candidates of cells sized for them.
+        wide_rows: (two grids) the most wide particles.
+        wide_candidates: (two grids) the most wide particles in one coarse cell's stencil.
+        coarse_candidates: (two grids) the most particles in one coarse cell's stencil
+            (the candidates of a wide particle's row).
     """
 
     max_neighbours: int = eqx.field(static=True)
@@ -134,9 +155,15 @@ class NeighbourCapacity(eqx.Module):
     stencil_capacity: int | None = eqx.field(static=True)
     tail_rows: int = eqx.field(static=True)
     tail_neighbours: int = eqx.field(static=True)
+    coarse_cells_per_axis: tuple[int, ...] | None = eqx.field(static=True)
+    wide_rows: int = eqx.field(static=True)
+    wide_candidates: int = eqx.field(static=True)
+    coarse_candidates: int = eqx.field(static=True)
 
-    def __init__(self, max_neighbours, cell_capacity, cells_per_axis, support, skin=0.1,
-                 stencil_capacity=None, tail_rows=0, tail_neighbours=0):
+    def __init__(self, max_neighbours, cell_capacity, cells_per_axis, support, skin=DEFAULT_SKIN,
+                 stencil_capacity=None, tail_rows=0, tail_neighbours=0,
+                 coarse_cells_per_axis=None, wide_rows=0, wide_candidates=0,
+                 coarse_candidates=0):
         self.max_neighbours = int(max_neighbours)
         self.cell_capacity = int(cell_capacity)
         self.cells_per_axis = tuple(int(c) for c in cells_per_axis)
@@ -145,6 +172,21 @@ class NeighbourCapacity(eqx.Module):
         self.stencil_capacity = None if stencil_capacity is None else int(stencil_capacity)
         self.tail_rows = int(tail_rows)
         self.tail_neighbours = int(tail_neighbours) if self.tail_rows > 0 else 0
+        self.coarse_cells_per_axis = (None if coarse_cells_per_axis is None
+                                      else tuple(int(c) for c in coarse_cells_per_axis))
+        self.wide_rows = int(wide_rows)
+        self.wide_candidates = int(wide_candidates)
+        self.coarse_candidates = int(coarse_candidates)
+        if self.coarse_cells_per_axis is not None and (
+                len(self.coarse_cells_per_axis) != len(self.cells_per_axis)
+                or min(self.coarse_cells_per_axis) < 1 or self.wide_rows < 1
+                or self.wide_candidates < 1 or self.coarse_candidates < 1
+                or all(c == 1 for c in self.cells_per_axis)):
+            raise ValueError(
+                f"NeighbourCapacity: a coarse grid {self.coarse_cells_per_axis} needs one "
+                f"entry per axis, a fine grid with more than one cell, and wide_rows, "
+                f"wide_candidates and coarse_candidates >= 1, got {self.wide_rows}, "
+                f"{self.wide_candidates} and {self.coarse_candidates}")
         if self.tail_rows < 0 or self.tail_neighbours < 0 or (
                 self.tail_rows > 0 and self.tail_neighbours < 1):
             raise ValueError(
@@ -166,6 +208,11 @@ class NeighbourCapacity(eqx.Module):
     def replace(self, **changes) -> NeighbourCapacity:
         """A copy with some fields changed, e.g. ``cap.replace(max_neighbours=64)``."""
         return dataclasses.replace(self, **changes)
+
+    @property
+    def two_grids(self) -> bool:
+        """True if the list is built on a fine and a coarse grid (``coarse_cells_per_axis``)."""
+        return self.coarse_cells_per_axis is not None
 
     @property
     def total_neighbours(self) -> int:
@@ -190,6 +237,8 @@ class NeighbourCapacity(eqx.Module):
                   "tail_neighbours": max(n - 1 - self.max_neighbours, 1)}
         if self.stencil_capacity is not None:
             limits["stencil_capacity"] = n
+        if self.two_grids:
+            limits.update(wide_rows=n, wide_candidates=n, coarse_candidates=n)
         return self.replace(**{k: min(getattr(self, k), v) for k, v in limits.items()})
 
     def candidates(self) -> int:
@@ -217,6 +266,12 @@ class NeighbourList(eqx.Module):
         tail_idx: (tail_rows, tail_neighbours) int32, their further neighbours, padded with
             N.
         max_tail_rows: int32 scalar, the number of particles with more than K neighbours.
+        max_wide_rows, max_wide_candidates, max_coarse_candidates: int32 scalars (two
+            grids, else 0): the number of wide particles, the most wide particles in a
+            coarse cell's stencil, the most particles in a wide particle's coarse stencil.
+        max_h_growth: float scalar, the largest relative growth of h beyond the h the list
+            was built for, in a density solve on it (0 from `build`; set by
+            `jspmhd.equations`). A value at ``skin`` means the solve was stopped by the skin.
     """
 
     idx: Array
@@ -230,6 +285,10 @@ class NeighbourList(eqx.Module):
     tail_ids: Array
     tail_idx: Array
     max_tail_rows: Array
+    max_wide_rows: Array
+    max_wide_candidates: Array
+    max_coarse_candidates: Array
+    max_h_growth: Array
 
     @property
     def mask(self) -> Array:
@@ -284,10 +343,10 @@ def _stencil(cells_per_axis, periodic, xp=np):
     return xp.stack(columns, axis=-1)
 
 
-def _layout(capacity: NeighbourCapacity):
-    """Static layout of a particle's candidate list and of its packed hit words.
+def _layout(t: int):
+    """Static layout of a particle's ``t`` candidate slots and of its packed hit words.
 
-    The ``T`` candidate slots (the contents of the stencil cells, concatenated in stencil
+    The ``t`` candidate slots (e.g. the contents of the stencil cells, concatenated in stencil
     order) are spread evenly over ``n_words = ceil(T / 64)`` 64-bit words (32-bit words with
     x64 off) of ``bits`` bits,
     each made of one or two chunks of ``chunk <= 32`` bits (so that no reduction is longer
@@ -297,7 +356,6 @@ def _layout(capacity: NeighbourCapacity):
     Returns:
         dict with n_slots (= n_words * bits >= T), chunk, n_words and bits.
     """
-    t = capacity.candidates()
     n_words = math.ceil(t / _word_bits())
     per_word = math.ceil(math.ceil(t / n_words) / 32)  # chunks per word: 1 or 2
     chunk = math.ceil(t / (n_words * per_word))
@@ -361,12 +419,12 @@ def _min_image(d, length):
     return jnp.where(d > half, d - length, jnp.where(d < -half, d + length, d))
 
 
-def _overflow_geometry(capacity: NeighbourCapacity, box: Box, max_radius):
+def _overflow_geometry(cells_per_axis, box: Box, max_radius):
     """True if the search radius is too large for the cell grid or the periodic box."""
-    w = _cell_widths(capacity.cells_per_axis, box)
+    w = _cell_widths(cells_per_axis, box)
     bad = jnp.zeros((), dtype=bool)
     r = max_radius * (1.0 + _WIDTH_TOL)
-    for d, n in enumerate(capacity.cells_per_axis):
+    for d, n in enumerate(cells_per_axis):
         if n > 1:
             bad = bad | (r >= w[d])
         if box.periodic[d]:
@@ -398,6 +456,149 @@ def _in_row_blocks(fn, rows, fills, n_blocks: int):
 # building
 
 
+def _stencil_table(cells_per_axis, periodic):
+    """The (M + 1, S) stencil table of `_stencil`: a constant if small, else computed in the
+    graph."""
+    nc = tuple(cells_per_axis)
+    s = 3 ** sum(c > 1 for c in nc)
+    if (int(np.prod(nc)) + 1) * s <= _MAX_CONSTANT:
+        return jnp.asarray(_stencil(nc, periodic))
+    return _stencil(nc, periodic, jnp)
+
+
+def _sort_by_cell(cells_per_axis, xw, box: Box):
+    """Bin wrapped positions (N, ndim) into a grid and sort them by cell (one integer-key
+    sort). Returns (cell (N,) of each particle, order (N,) particle at each sorted position,
+    cell_s (N,) cell of each sorted position, count (M + 1,) particles per cell (the last
+    entry is the empty cell, 0), start (M + 1,) first sorted position of each cell,
+    sorted_pos (N,) sorted position of each particle)."""
+    n = xw.shape[0]
+    m = int(np.prod(cells_per_axis))
+    cell = _bin(cells_per_axis, xw, box)
+    iota = jnp.arange(n, dtype=jnp.int32)
+    key_dtype = jnp.int32 if (m + 1) * n < 2**31 else jnp.int64
+    key = jax.lax.sort(cell.astype(key_dtype) * n + iota, is_stable=False)
+    order = (key % n).astype(jnp.int32)
+    cell_s = (key // n).astype(jnp.int32)
+    count = jnp.zeros(m + 1, jnp.int32).at[cell].add(1)
+    start = jnp.cumsum(count) - count
+    sorted_pos = jnp.zeros(n, jnp.int32).at[order].set(iota)
+    return cell, order, cell_s, count, start, sorted_pos
+
+
+def _stencil_contents(nbr, count, start, n_slots: int, t_max: int, sentinel: int):
+    """The contents of every row's stencil cells, concatenated in stencil order.
+
+    Args: nbr (R, S) stencil cells of each row (`_stencil`); count, start (M + 1,) per cell
+    (of some cell-sorted array); n_slots >= t_max slots per row, of which the first t_max
+    may be filled; sentinel: the index of the padding.
+
+    Returns: (positions in the sorted array (R, n_slots) padded with ``sentinel``, the number
+    of particles in each row's stencil (R,), where each stencil cell begins (R, S))."""
+    rows, n_sten = nbr.shape
+    sten_count = count[nbr]
+    sten_end = jnp.cumsum(sten_count, axis=1)
+    sten_begin = sten_end - sten_count
+    n_cand = sten_end[:, -1]
+    tt = jnp.arange(n_slots, dtype=jnp.int32)[None, :]
+    offset = start[nbr] - sten_begin  # candidate t in stencil cell s is at offset[s] + t
+    first = jnp.broadcast_to(offset[:, :1], (rows, n_slots))
+    for j in range(1, n_sten):
+        first = jnp.where(tt >= sten_begin[:, j : j + 1], offset[:, j : j + 1], first)
+    valid = tt < jnp.minimum(n_cand, t_max)[:, None]
+    return jnp.where(valid, first + tt, sentinel), n_cand, sten_begin
+
+
+def _hit_words(layout, box: Box, tables, own_x, own_r, own_t, own_cells):
+    """Hit words (R, n_words) of R particles against their candidates.
+
+    ``tables`` is a list of sections, each (coordinates: one (C + 1, slots) table per axis,
+    radii^2 (C + 1, slots)) with a whole number of ``layout["bits"]``-bit words of slots; row
+    r's candidates in section i are its row ``own_cells[i][r]``, and its hit words are those
+    of the sections side by side. A pair is a hit where r^2 < max(R_a^2, R_b^2), except at
+    slot ``own_t`` of the first section (the particle itself). Each section is tested and
+    packed on its own, so that XLA fuses its gathers into the test (a concatenation of the
+    sections' candidates would be materialised)."""
+    chunk, bits = layout["chunk"], layout["bits"]
+    rows = own_r.shape[0]
+    wd = _word_dtype()
+    shifts = jnp.left_shift(wd(1), jnp.arange(chunk, dtype=wd))
+    per_word = bits // chunk
+    out = []
+    for i, ((tab_x, tab_r), cells) in enumerate(zip(tables, own_cells)):
+        n_slots = tab_r.shape[1]
+        r2 = 0.0
+        for d in range(len(own_x)):
+            diff = own_x[d][:, None] - tab_x[d][cells]
+            if box.periodic[d]:
+                diff = _min_image(diff, box.size[d])
+            r2 = r2 + diff * diff
+        hit = r2 < jnp.maximum(own_r[:, None], tab_r[cells])
+        if i == 0:
+            hit = hit & (jnp.arange(n_slots, dtype=jnp.int32)[None, :] != own_t[:, None])
+        # pack into words: chunks of <= 32 bits, then per_word chunks per word
+        hit = hit.reshape(rows, n_slots // chunk, chunk)
+        pieces = jnp.sum(jnp.where(hit, shifts, wd(0)), axis=-1, dtype=wd)
+        pieces = pieces.reshape(rows, n_slots // bits, per_word)
+        words = pieces[..., 0]
+        for q in range(1, per_word):
+            words = words | (pieces[..., q] << wd(q * chunk))
+        out.append(words)
+    return out[0] if len(out) == 1 else jnp.concatenate(out, axis=1)
+
+
+def _compact(layout, lookup, n, rows_words, rows_keys, first: int, width: int):
+    """Slots first .. first + width - 1 of R rows of hit words: neighbour ids (R, width),
+    padded with ``n``. ``lookup(rows_keys, flat)`` maps each row's candidate slots (R, width)
+    to particle ids; rows_keys is a tuple of (R,) arrays it needs (e.g. the rows' cells).
+
+    No sorting: the prefix sum of the words' popcounts gives, for every slot, the word that
+    holds it, and a branch-free binary search with popcounts the bit."""
+    n_slots, n_words, bits = layout["n_slots"], layout["n_words"], layout["bits"]
+    rows_pop = jax.lax.population_count(rows_words).astype(jnp.int32)
+    rows_incl = jnp.cumsum(rows_pop, axis=-1)
+    r = rows_words.shape[0]
+    kk = first + jnp.arange(width, dtype=jnp.int32)[None, :]
+    if n_words <= _UNROLL_WORDS:
+        wk = jnp.zeros((r, width), jnp.int32)
+        word_k = jnp.broadcast_to(rows_words[:, :1], (r, width))
+        before = jnp.zeros((r, width), jnp.int32)
+        for w in range(1, n_words):
+            go = kk >= rows_incl[:, w - 1 : w]
+            wk = jnp.where(go, w, wk)
+            word_k = jnp.where(go, rows_words[:, w : w + 1], word_k)
+            before = jnp.where(go, rows_incl[:, w - 1 : w], before)
+    else:
+        # word holding slot k: the number of words whose inclusive prefix is <= k
+        wk = jnp.sum(rows_incl[:, None, :-1] <= kk[:, :, None], axis=-1, dtype=jnp.int32)
+        word_k = jnp.take_along_axis(rows_words, wk, axis=1)
+        before = jnp.take_along_axis(rows_incl - rows_pop, wk, axis=1)
+    bit = _select_bit(word_k, kk - before)
+    flat = jnp.minimum(wk * bits + bit, n_slots - 1)
+    return jnp.where(kk < rows_incl[:, -1:], lookup(rows_keys, flat), n).astype(jnp.int32)
+
+
+def _compact_rows(layout, lookup, n, rows_words, rows_keys, first: int, width: int):
+    """`_compact`, in blocks of rows where its (rows, width, n_words) search is large."""
+    r = rows_words.shape[0]
+    n_blocks = 1
+    if layout["n_words"] > _UNROLL_WORDS:
+        n_blocks = min(r, -(-r * width * layout["n_words"] // _MAX_TEST_ENTRIES))
+    # padding rows: no hits (all-zero words), keys 0
+    return _in_row_blocks(lambda w, keys: _compact(layout, lookup, n, w, keys, first, width),
+                          (rows_words, rows_keys), (0, tuple(0 for _ in rows_keys)), n_blocks)
+
+
+def _table_lookup(table, n_slots):
+    """A `_compact` lookup into one (C + 1, n_slots) id table, keyed by the rows' cells."""
+    flat_table = table.reshape(-1)
+
+    def lookup(keys, flat):
+        return flat_table[keys[0][:, None] * n_slots + flat]
+
+    return lookup
+
+
 @jax.jit
 def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) -> NeighbourList:
     """Build the neighbour list with the fixed sizes of ``capacity`` (pure; jit-able).
@@ -427,133 +628,152 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
             f"neighbours: positions have ndim {ndim}, the box {box.ndim} and the capacity "
             f"{len(capacity.cells_per_axis)}"
         )
-    if any(p and c == 2 for p, c in zip(box.periodic, capacity.cells_per_axis)):
-        raise ValueError(
-            f"neighbours: cells_per_axis {capacity.cells_per_axis}: a periodic axis needs 1 "
-            "or at least 3 cells (with 2 its stencil would hold the same cell twice)"
-        )
-    lay = _layout(capacity)
-    n_slots, chunk, n_words, bits = lay["n_slots"], lay["chunk"], lay["n_words"], lay["bits"]
+    grids = (capacity.cells_per_axis,) + ((capacity.coarse_cells_per_axis,)
+                                          if capacity.two_grids else ())
+    for nc in grids:
+        if any(p and c == 2 for p, c in zip(box.periodic, nc)):
+            raise ValueError(
+                f"neighbours: cells_per_axis {nc}: a periodic axis needs 1 or at least 3 "
+                "cells (with 2 its stencil would hold the same cell twice)"
+            )
+    two = capacity.two_grids
     m = int(np.prod(capacity.cells_per_axis))
     k_max = capacity.max_neighbours
-    if (m + 1) * capacity.stencil_cells <= _MAX_CONSTANT:  # (M + 1, S) stencil table
-        nbr = jnp.asarray(_stencil(capacity.cells_per_axis, box.periodic))
-    else:
-        nbr = _stencil(capacity.cells_per_axis, box.periodic, jnp)
-    n_sten = capacity.stencil_cells
     t_max = capacity.candidates()
-
-    # 1. cells: sort by cell (one integer-key sort), cell start and count
+    radius = capacity.radius_factor * h
+    r2 = radius**2
     xw = _wrap(x, box)
-    cell = _bin(capacity.cells_per_axis, xw, box)
-    iota = jnp.arange(n, dtype=jnp.int32)
-    key_dtype = jnp.int32 if (m + 1) * n < 2**31 else jnp.int64
-    key = jax.lax.sort(cell.astype(key_dtype) * n + iota, is_stable=False)
-    order = (key % n).astype(jnp.int32)  # particle at each sorted position
-    cell_s = (key // n).astype(jnp.int32)  # cell of each sorted position
-    count = jnp.zeros(m + 1, jnp.int32).at[cell].add(1)
-    start = jnp.cumsum(count) - count
-    sorted_pos = jnp.zeros(n, jnp.int32).at[order].set(iota)  # sorted position of each particle
 
-    # 2. every cell's candidate list: its stencil cells' contents, concatenated in stencil
-    #    order, as sorted positions (M + 1, n_slots), and the candidates' coordinates and
-    #    radii^2 (empty slots: inf and 0, never a hit)
-    sten_count = count[nbr]  # (M + 1, S)
-    sten_end = jnp.cumsum(sten_count, axis=1)
-    sten_begin = sten_end - sten_count
-    n_cand = sten_end[:, -1]
-    tt = jnp.arange(n_slots, dtype=jnp.int32)[None, :]
-    offset = start[nbr] - sten_begin  # candidate t in stencil cell s is at offset[s] + t
-    first = jnp.broadcast_to(offset[:, :1], (m + 1, n_slots))
-    for j in range(1, n_sten):
-        first = jnp.where(tt >= sten_begin[:, j : j + 1], offset[:, j : j + 1], first)
-    valid = tt < jnp.minimum(n_cand, t_max)[:, None]
-    cand = jnp.where(valid, first + tt, n)  # N: the sentinel
+    # 1. the (fine) grid: sort by cell; every cell's candidate list is the contents of its
+    #    3^ndim stencil cells (sorted positions, padded with the sentinel N)
+    cell, order, cell_s, count, start, sorted_pos = _sort_by_cell(capacity.cells_per_axis, xw,
+                                                                  box)
+    nbr = _stencil_table(capacity.cells_per_axis, box.periodic)
+    lay = _layout(t_max)
+    n_fine = lay["n_slots"]
+    if two:  # a second section of whole words of the same width: the wide candidates
+        t_wide = capacity.wide_candidates
+        slots_w = lay["bits"] * math.ceil(t_wide / lay["bits"])
+        lay = dict(lay, n_words=lay["n_words"] + slots_w // lay["bits"],
+                   n_slots=n_fine + slots_w)
+    cand, n_cand, sten_begin = _stencil_contents(nbr, count, start, n_fine, t_max, n)
     cand = materialise(cand, n_cand[0] >= 0)  # computed once, not in each table below
-    # sorted coordinates (one array per axis), radii^2 and ids, with the sentinel entry N
-    xs = [_append(xw[:, d][order], jnp.inf) for d in range(ndim)]
-    rs = _append(((capacity.radius_factor * h) ** 2)[order], 0.0)
     ids = _append(order, n)
-    cand_x = [xs[d][cand] for d in range(ndim)]
-    cand_r, cand_id = rs[cand], ids[cand]
-    cand_x, cand_r, cand_id, xs, rs = materialise(
-        (cand_x, cand_r, cand_id, xs, rs), n_cand[0] >= 0
-    )
-
-    # 3. distances, particles in sorted order against their cell's candidates: (N, n_slots),
-    #    packed into hit words (N, n_words); in blocks of rows where (N, n_slots) is large
+    xs = [_append(xw[:, d][order], jnp.inf) for d in range(ndim)]  # sorted, + sentinel
+    rs = _append(r2[order], 0.0)
+    if two:
+        # particles whose search radius reaches past a fine cell are "wide": the fine tables
+        # leave them out (their coordinates at infinity, radius 0) and they are searched on
+        # the coarse grid instead, so that a few large h do not widen every fine cell
+        widths = _cell_widths(capacity.cells_per_axis, box)
+        limit = jnp.min(jnp.stack([widths[d] for d, c in enumerate(capacity.cells_per_axis)
+                                   if c > 1]))
+        wide = radius * (1.0 + _WIDTH_TOL) >= limit
+        wide_s = _append(wide[order], False)
+        xs_fine = [jnp.where(wide_s, jnp.inf, xs[d]) for d in range(ndim)]
+        rs_fine = jnp.where(wide_s, 0.0, rs)
+    else:
+        xs_fine, rs_fine = xs, rs
+    tables = [([xs_fine[d][cand] for d in range(ndim)], rs_fine[cand])]
+    tables = materialise(tables, n_cand[0] >= 0)
+    cand_id = materialise(ids[cand], n_cand[0] >= 0)
     # the particle itself is candidate t_self of its own cell (the centre stencil cell)
-    t_self = sten_begin[cell_s, n_sten // 2] + iota - start[cell_s]
-    wd = _word_dtype()
-    shifts = jnp.left_shift(wd(1), jnp.arange(chunk, dtype=wd))
-    per_word = bits // chunk
+    iota = jnp.arange(n, dtype=jnp.int32)
+    t_self = sten_begin[cell_s, nbr.shape[1] // 2] + iota - start[cell_s]
+    own_cells = [cell_s]
+    lookup = _table_lookup(cand_id, n_fine)
 
-    def hit_words(own_x, own_r, own_cell, own_t):
-        """Hit words (R, n_words) of R sorted particles against their cells' candidates."""
-        rows = own_cell.shape[0]
-        r2 = 0.0
-        for d in range(ndim):
-            diff = own_x[d][:, None] - cand_x[d][own_cell]
-            if box.periodic[d]:
-                diff = _min_image(diff, box.size[d])
-            r2 = r2 + diff * diff
-        hit = (r2 < jnp.maximum(own_r[:, None], cand_r[own_cell])) & (tt != own_t[:, None])
-        # pack into 64-bit words: chunks of <= 32 bits, then per_word chunks per word
-        hit = hit.reshape(rows, n_slots // chunk, chunk)
-        pieces = jnp.sum(jnp.where(hit, shifts, wd(0)), axis=-1, dtype=wd)
-        pieces = pieces.reshape(rows, n_words, per_word)
-        out = pieces[..., 0]
-        for q in range(1, per_word):
-            out = out | (pieces[..., q] << wd(q * chunk))
-        return out
+    if two:
+        # 2. the coarse grid (cells wider than the largest search radius): the wide
+        #    particles in each coarse cell's stencil (a second candidate section of every
+        #    row: the wide partners of narrow particles), and all particles in it (the
+        #    candidates of the wide particles' own rows)
+        nc_c = capacity.coarse_cells_per_axis
+        m_c = int(np.prod(nc_c))
+        cell_c, order_c, cell_cs, count_c, start_c, sorted_pos_c = _sort_by_cell(nc_c, xw, box)
+        nbr_c = _stencil_table(nc_c, box.periodic)
+        w_rows = capacity.wide_rows
+        # the wide particles in coarse-cell order (padded with N), and their coarse cells
+        wsel = jnp.nonzero(wide[order_c], size=w_rows, fill_value=n)[0].astype(jnp.int32)
+        w_valid = wsel < n
+        w_ids = jnp.where(w_valid, order_c[jnp.minimum(wsel, n - 1)], n)
+        w_cell = jnp.where(w_valid, cell_cs[jnp.minimum(wsel, n - 1)], m_c)
+        count_w = jnp.zeros(m_c + 1, jnp.int32).at[w_cell].add(w_valid.astype(jnp.int32))
+        start_w = jnp.cumsum(count_w) - count_w
+        cand_w, n_cand_w, _ = _stencil_contents(nbr_c, count_w, start_w, slots_w, t_wide,
+                                                w_rows)
+        safe_w = jnp.minimum(w_ids, n - 1)
+        wx = [_append(jnp.where(w_valid, xw[safe_w, d], jnp.inf), jnp.inf)
+              for d in range(ndim)]
+        wr = _append(jnp.where(w_valid, r2[safe_w], 0.0), 0.0)
+        wid = _append(w_ids, n)
+        tables.append(materialise(([wx[d][cand_w] for d in range(ndim)], wr[cand_w]),
+                                  n_cand_w[0] >= 0))
+        cand_w_id = materialise(wid[cand_w], n_cand_w[0] >= 0)
+        own_cells.append(cell_c[order])
+        fine_table, wide_table = cand_id.reshape(-1), cand_w_id.reshape(-1)
 
-    own = ([xs[d][:n] for d in range(ndim)], rs[:n], cell_s, t_self)
-    # padding rows: at infinity with radius 0 in the empty cell m (no hits)
-    words = _in_row_blocks(hit_words, own, ([jnp.inf] * ndim, 0.0, m, -1),
-                           -(-n * n_slots // _MAX_TEST_ENTRIES))
+        def lookup(keys, flat):  # noqa: F811 (fine section, then the wide section)
+            in_fine = flat < n_fine
+            f = fine_table[keys[0][:, None] * n_fine + jnp.minimum(flat, n_fine - 1)]
+            w = wide_table[keys[1][:, None] * slots_w + jnp.clip(flat - n_fine, 0,
+                                                                 slots_w - 1)]
+            return jnp.where(in_fine, f, w)
 
-    # 4. per particle (original order): compaction of the hit bits into K slots, and of the
-    #    rows with more than K neighbours into the tail rows
+    # 3. distances, particles in sorted order against their candidates: (N, n_slots),
+    #    packed into hit words (N, n_words); in blocks of rows where (N, n_slots) is large
+    own = ([xs[d][:n] for d in range(ndim)], rs[:n], t_self, own_cells)
+    # padding rows: at infinity with radius 0 in the empty cells (no hits)
+    fills = ([jnp.inf] * ndim, 0.0, -1, [m] + ([m_c] if two else []))
+    words = _in_row_blocks(
+        lambda ox, orr, ot, oc: _hit_words(lay, box, tables, ox, orr, ot, oc), own, fills,
+        -(-n * lay["n_slots"] // _MAX_TEST_ENTRIES))
+    # 4. per particle (original order): compaction of the hit bits into K slots
     words = words[sorted_pos]  # (N, n_words)
-    pop = jax.lax.population_count(words).astype(jnp.int32)
-    incl = jnp.cumsum(pop, axis=-1)
-    total = incl[:, -1]
+    keys = (cell,) + ((cell_c,) if two else ())
+    total = jnp.sum(jax.lax.population_count(words).astype(jnp.int32), axis=-1,
+                    dtype=jnp.int32)
 
-    def compact(rows_words, rows_pop, rows_incl, rows_cell, first, width):
-        """Slots first .. first + width - 1 of the given rows: neighbour ids, padded with N."""
-        r = rows_words.shape[0]
-        kk = first + jnp.arange(width, dtype=jnp.int32)[None, :]
-        if n_words <= _UNROLL_WORDS:
-            wk = jnp.zeros((r, width), jnp.int32)
-            word_k = jnp.broadcast_to(rows_words[:, :1], (r, width))
-            before = jnp.zeros((r, width), jnp.int32)
-            for w in range(1, n_words):
-                go = kk >= rows_incl[:, w - 1 : w]
-                wk = jnp.where(go, w, wk)
-                word_k = jnp.where(go, rows_words[:, w : w + 1], word_k)
-                before = jnp.where(go, rows_incl[:, w - 1 : w], before)
-        else:
-            # word holding slot k: the number of words whose inclusive prefix is <= k
-            wk = jnp.sum(rows_incl[:, None, :-1] <= kk[:, :, None], axis=-1, dtype=jnp.int32)
-            word_k = jnp.take_along_axis(rows_words, wk, axis=1)
-            before = jnp.take_along_axis(rows_incl - rows_pop, wk, axis=1)
-        bit = _select_bit(word_k, kk - before)
-        flat = jnp.minimum(wk * bits + bit, n_slots - 1)
-        ids = cand_id.reshape(-1)[rows_cell[:, None] * n_slots + flat]
-        return jnp.where(kk < rows_incl[:, -1:], ids, n).astype(jnp.int32)
+    def main_rows(sel, first, width):
+        return _compact_rows(lay, lookup, n, words[sel], tuple(k[sel] for k in keys), first,
+                             width)
 
-    def compact_rows(rows_words, rows_pop, rows_incl, rows_cell, first, width):
-        """`compact`, in blocks of rows where its (rows, width, n_words) search is large."""
-        r = rows_words.shape[0]
-        n_blocks = 1
-        if n_words > _UNROLL_WORDS:
-            n_blocks = min(r, -(-r * width * n_words // _MAX_TEST_ENTRIES))
-        # padding rows: no hits (all-zero words and counts), cell 0
-        return _in_row_blocks(lambda *rows: compact(*rows, first, width),
-                              (rows_words, rows_pop, rows_incl, rows_cell), (0, 0, 0, 0),
-                              n_blocks)
+    idx = _compact_rows(lay, lookup, n, words, keys, 0, k_max)
+    extra = {}
+    if two:
+        # 5. the wide particles' own rows: against every particle in their coarse stencil
+        t_coarse = capacity.coarse_candidates
+        lay_c = _layout(t_coarse)
+        cand_c, n_cand_c, sten_begin_c = _stencil_contents(nbr_c, count_c, start_c,
+                                                           lay_c["n_slots"], t_coarse, n)
+        xs_c = [_append(xw[:, d][order_c], jnp.inf) for d in range(ndim)]
+        rs_c = _append(r2[order_c], 0.0)
+        coarse_tables, coarse_id = materialise(
+            ([([xs_c[d][cand_c] for d in range(ndim)], rs_c[cand_c])],
+             _append(order_c, n)[cand_c]), n_cand_c[0] >= 0)
+        t_self_c = jnp.where(
+            w_valid,
+            sten_begin_c[w_cell, nbr_c.shape[1] // 2] + wsel - start_c[w_cell], -1)
+        w_words = _in_row_blocks(
+            lambda ox, orr, ot, oc: _hit_words(lay_c, box, coarse_tables, ox, orr, ot, oc),
+            ([wx[d][:w_rows] for d in range(ndim)], wr[:w_rows], t_self_c, [w_cell]),
+            ([jnp.inf] * ndim, 0.0, -1, [m_c]),
+            -(-w_rows * lay_c["n_slots"] // _MAX_TEST_ENTRIES))
+        lookup_c = _table_lookup(coarse_id, lay_c["n_slots"])
+        w_total = jnp.sum(jax.lax.population_count(w_words).astype(jnp.int32), axis=-1,
+                          dtype=jnp.int32)
+        w_idx = _compact_rows(lay_c, lookup_c, n, w_words, (w_cell,), 0, k_max)
+        # the wide rows replace the (partial) fine rows of the same particles
+        idx = idx.at[w_ids].set(w_idx, mode="drop")
+        total = total.at[w_ids].set(w_total, mode="drop")
+        w_slot = jnp.full((n + 1,), w_rows, jnp.int32).at[w_ids].set(
+            jnp.arange(w_rows, dtype=jnp.int32))[:n]
+        extra = dict(
+            max_wide_rows=jnp.sum(wide, dtype=jnp.int32),
+            max_wide_candidates=jnp.max(n_cand_w),
+            max_coarse_candidates=jnp.max(jnp.where(w_valid, n_cand_c[w_cell], 0)),
+        )
 
-    idx = compact_rows(words, pop, incl, cell, 0, k_max)
     m_tail, k_tail = capacity.tail_rows, capacity.tail_neighbours
     heavy = total > k_max
     n_heavy = jnp.sum(heavy, dtype=jnp.int32)
@@ -561,8 +781,12 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         # the first tail_rows particles with more than max_neighbours neighbours, in order
         tail_ids = jnp.nonzero(heavy, size=m_tail, fill_value=n)[0].astype(jnp.int32)
         safe = jnp.minimum(tail_ids, n - 1)
-        tail_idx = compact_rows(words[safe], pop[safe], incl[safe], cell[safe], k_max,
-                                k_tail)
+        tail_idx = main_rows(safe, k_max, k_tail)
+        if two:
+            ws = jnp.minimum(w_slot[safe], w_rows - 1)
+            w_tail = _compact_rows(lay_c, lookup_c, n, w_words[ws], (w_cell[ws],), k_max,
+                                   k_tail)
+            tail_idx = jnp.where((w_slot[safe] < w_rows)[:, None], w_tail, tail_idx)
         tail_idx = jnp.where((tail_ids < n)[:, None], tail_idx, n)
     else:
         tail_ids = jnp.zeros((0,), jnp.int32)
@@ -577,8 +801,15 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         | ((n_heavy > m_tail) if m_tail > 0 else (max_count > k_max))
         | (max_occupancy > capacity.cell_capacity)
         | (max_candidates > t_max)
-        | _overflow_geometry(capacity, box, max_radius)
     )
+    if two:
+        overflow = (overflow | (extra["max_wide_rows"] > w_rows)
+                    | (extra["max_wide_candidates"] > t_wide)
+                    | (extra["max_coarse_candidates"] > t_coarse)
+                    | _overflow_geometry(capacity.coarse_cells_per_axis, box, max_radius))
+    else:
+        overflow = overflow | _overflow_geometry(capacity.cells_per_axis, box, max_radius)
+    zero = jnp.zeros((), jnp.int32)
     return NeighbourList(
         idx=idx,
         count=total,
@@ -591,7 +822,20 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         tail_ids=tail_ids,
         tail_idx=tail_idx,
         max_tail_rows=n_heavy,
+        max_wide_rows=extra.get("max_wide_rows", zero),
+        max_wide_candidates=extra.get("max_wide_candidates", zero),
+        max_coarse_candidates=extra.get("max_coarse_candidates", zero),
+        max_h_growth=jnp.zeros((), h.dtype),
     )
+
+
+def candidates_per_particle(capacity: NeighbourCapacity) -> int:
+    """Distance tests per particle of one `build` with this capacity (the slots of its
+    candidate list; with two grids, both sections)."""
+    slots = _layout(capacity.candidates())["n_slots"]
+    if capacity.two_grids:
+        slots += capacity.wide_candidates
+    return slots
 
 
 def update(nlist: NeighbourList, positions, smoothing_length, box: Box) -> NeighbourList:
@@ -631,7 +875,7 @@ def _wrap_and_bin(cells_per_axis, x, box):
     return xw, _bin(cells_per_axis, xw, box)
 
 
-def _host_counts(cells_per_axis, positions, h, box, factor):
+def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True):
     """Exact (max cell occupancy, max stencil occupancy, max neighbour count) on a grid,
     computed on the host with numpy (same binning and pair arithmetic as `build`), one
     stencil offset at a time so that memory stays O(N * cell occupancy)."""
@@ -646,7 +890,7 @@ def _host_counts(cells_per_axis, positions, h, box, factor):
     start = np.concatenate([[0], np.cumsum(counts)[:-1]])
     size = np.asarray(box.size, dtype=xw.dtype)
     neighbours = np.zeros(n, dtype=np.int64)
-    for s in range(nbr.shape[1]):
+    for s in range(nbr.shape[1] if pairs else 0):
         other = nbr[cells, s]  # (N,) the stencil cell s of every particle
         reps = counts[other]
         a = np.repeat(np.arange(n), reps)
@@ -691,17 +935,52 @@ def _main_width(counts, multiplier, quantile, n):
     return main, rows, width
 
 
+def _wide_counts(cells_per_axis, coarse_cells_per_axis, positions, h, box, factor):
+    """(number of wide particles, the most wide particles in one coarse cell's stencil) for
+    a fine and a coarse grid (host side, numpy; the same criterion as `build`)."""
+    size = np.asarray(box.size, dtype=float)
+    limit = min(size[d] / c for d, c in enumerate(cells_per_axis) if c > 1)
+    radius = factor * np.asarray(h, dtype=float)
+    wide = radius * (1.0 + _WIDTH_TOL) >= limit
+    _, cells = _wrap_and_bin(tuple(coarse_cells_per_axis), jnp.asarray(positions), box)
+    m_c = int(np.prod(coarse_cells_per_axis))
+    per_cell = np.append(np.bincount(np.asarray(cells)[wide], minlength=m_c), 0)
+    nbr = _stencil(coarse_cells_per_axis, box.periodic)[:m_c]
+    return int(wide.sum()), int(per_cell[nbr].sum(axis=1).max())
+
+
 def _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier, minimum=None,
-           quantile=None):
+                    quantile=None, coarse_cells_per_axis=None):
     """Count the cell and stencil occupancies and the neighbours exactly on this grid (host
     side, numpy): the capacity with those counts times ``multiplier`` (and at least the
     capacities of ``minimum``, if given); with ``quantile`` the rows are as wide as that
-    quantile of the counts (plus headroom) and the crowded rest goes into tail rows."""
+    quantile of the counts (plus headroom) and the crowded rest goes into tail rows. With
+    ``coarse_cells_per_axis`` a two-grid capacity (`NeighbourCapacity`): the neighbours are
+    counted on the coarse grid, the wide particles (at least N/32 rows) and the coarse
+    stencils sized too."""
     x = jnp.asarray(positions)
     h = jnp.asarray(h, dtype=x.dtype)
     probe = NeighbourCapacity(1, 1, cells_per_axis, support, skin)
-    occ, stencil_occ, counts = _host_counts(cells_per_axis, x, h, box, probe.radius_factor)
     n = x.shape[0]
+    two = {}
+    if coarse_cells_per_axis is not None:
+        _, coarse_occ, counts = _host_counts(coarse_cells_per_axis, x, h, box,
+                                             probe.radius_factor)
+        occ, stencil_occ, _ = _host_counts(cells_per_axis, x, h, box, probe.radius_factor,
+                                           pairs=False)
+        n_wide, wide_occ = _wide_counts(cells_per_axis, coarse_cells_per_axis, x, h, box,
+                                        probe.radius_factor)
+        two = dict(coarse_cells_per_axis=coarse_cells_per_axis,
+                   wide_rows=max(math.ceil(multiplier * n_wide), math.ceil(n / 32), 8),
+                   wide_candidates=max(math.ceil(multiplier * wide_occ), 8),
+                   coarse_candidates=math.ceil(multiplier * coarse_occ))
+        if minimum is not None and minimum.two_grids:
+            two = {k: v if k == "coarse_cells_per_axis" else max(v, getattr(minimum, k))
+                   for k, v in two.items()}
+        two = {k: v if k == "coarse_cells_per_axis" else _round_up(v, 8)
+               for k, v in two.items()}
+    else:
+        occ, stencil_occ, counts = _host_counts(cells_per_axis, x, h, box, probe.radius_factor)
     k, rows, width = _main_width(counts, multiplier, quantile, n)
     c = math.ceil(multiplier * occ)
     t = math.ceil(multiplier * stencil_occ)
@@ -720,16 +999,16 @@ def _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier
     # round up, so that similar states share capacities and hence compiled functions
     k, c, t = _round_up(k, 4), _round_up(c, 2), _round_up(t, 8)
     cap = NeighbourCapacity(k, c, cells_per_axis, support, skin, stencil_capacity=t,
-                            tail_rows=rows, tail_neighbours=width).capped(n)
+                            tail_rows=rows, tail_neighbours=width, **two).capped(n)
     return cap.replace(stencil_capacity=min(cap.stencil_capacity,
                                             cap.stencil_cells * cap.cell_capacity))
 
 
 def _sized(cells_per_axis, positions, h, box, support, skin, multiplier, minimum=None,
-           quantile=None):
+           quantile=None, coarse_cells_per_axis=None):
     """`_sized_capacity`, then the list built with it."""
     cap = _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier,
-                          minimum, quantile)
+                          minimum, quantile, coarse_cells_per_axis)
     return build(cap, jnp.asarray(positions), jnp.asarray(h, dtype=jnp.asarray(positions).dtype),
                  box)
 
@@ -740,12 +1019,13 @@ def size(
     box: Box,
     *,
     support: float,
-    skin: float = 0.1,
+    skin: float = DEFAULT_SKIN,
     capacity_multiplier: float = 1.5,
     min_cell_width: float | None = None,
     cell_margin: float = 1.0,
     max_cells: int | None = None,
     quantile: float | None = 0.95,
+    fine_quantile: float | None = 0.9,
 ) -> NeighbourCapacity:
     """The `NeighbourCapacity` of a neighbour list for these particles (host side, numpy;
     nothing is compiled). `allocate` is this and `build`.
@@ -758,12 +1038,19 @@ def size(
     compiled shapes) must change. ``max_neighbours`` and ``cell_capacity`` are the counts
     found now times ``capacity_multiplier`` (rounded up).
 
+    Where the search radii spread (a hot, rarefied region with large h), the list is built on
+    two grids (see `NeighbourCapacity`): a fine grid with cells ``max(cell_margin, 1.2)``
+    times the ``fine_quantile`` search radius wide, and the coarse grid above for the few
+    particles with larger radii. Two grids are chosen where the fine grid has at least twice
+    as many cells and saves at least 2^26 distance tests per build (a hot 3D bubble; in 2D
+    the larger compiled step costs more than it saves).
+
     Args:
         positions: (N, ndim) positions.
         smoothing_length: (N,) smoothing lengths.
         box: the `Box`.
         support: kernel support radius in units of h (2 cubic spline, 3 quintic).
-        skin: relative margin on the search radius (default 0.1).
+        skin: relative margin on the search radius (default `DEFAULT_SKIN`, 0.03).
         capacity_multiplier: headroom factor on the neighbour count and cell occupancy.
         min_cell_width: optional lower bound on the cell width.
         cell_margin: factor (>= 1) on the search radius giving the cell width.
@@ -772,6 +1059,8 @@ def size(
         quantile: rows of ``max_neighbours`` slots sized for this quantile of the counts
             (times 1.1), with tail rows for the particles above it, where that saves pair
             slots (0.95); None: every row as wide as the largest count needs.
+        fine_quantile: the quantile of the search radii that sizes the fine grid of two
+            grids (0.9); None: always one grid.
 
     Returns:
         The `NeighbourCapacity` (what a static config stores).
@@ -788,8 +1077,40 @@ def size(
     radius = float(support) * (1.0 + float(skin)) * float(np.max(h))
     width = max(radius * cell_margin, float(min_cell_width or 0.0))
     nc = _grid(box, width, x.shape[0], max_cells)
+    fine = _fine_grid(nc, x, h, box, support, skin, cell_margin, max_cells, fine_quantile)
+    if fine is not None:
+        return _sized_capacity(fine, x, h, box, support, skin, capacity_multiplier,
+                               quantile=quantile, coarse_cells_per_axis=nc)
     return _sized_capacity(nc, x, h, box, support, skin, capacity_multiplier,
                            quantile=quantile)
+
+
+# the fine grid of two grids: cells this much wider than the fine_quantile search radius
+# (h may grow that much before a particle counts as wide)
+_FINE_MARGIN = 1.2
+# two grids only where they save at least this many distance tests per build (estimated
+# from the mean cell occupancies): their second section and the wide rows make the compiled
+# step larger (measured +5 s of compilation on the 2D blast wave, for 3 ms saved per step
+# there), so they pay only where one grid's cells hold hundreds (a hot 3D bubble)
+_TWO_GRID_SAVING = 2**26
+
+
+def _fine_grid(coarse, x, h, box, support, skin, cell_margin, max_cells, fine_quantile):
+    """The fine grid of a two-grid list under the ``coarse`` one, or None where one grid is
+    as good: the fine grid would not have at least twice as many cells, or would save fewer
+    than ``_TWO_GRID_SAVING`` distance tests per build."""
+    if fine_quantile is None:
+        return None
+    radius = float(support) * (1.0 + float(skin)) * np.asarray(h, dtype=float)
+    width = max(cell_margin, _FINE_MARGIN) * float(np.quantile(radius, fine_quantile))
+    n = x.shape[0]
+    fine = _grid(box, width, n, max_cells)
+    m_f, m_c = int(np.prod(fine)), int(np.prod(coarse))
+    stencil = 3 ** sum(c > 1 for c in coarse)
+    saving = n * stencil * (n / m_c - n / m_f)
+    if all(c == 1 for c in fine) or m_f < 2 * m_c or saving < _TWO_GRID_SAVING:
+        return None
+    return fine
 
 
 def allocate(positions, smoothing_length, box: Box, *, support: float,
@@ -829,15 +1150,21 @@ def reallocate(
     h = jnp.asarray(smoothing_length, dtype=x.dtype)
     radius = cap.radius_factor * float(jnp.max(h))
     nc = _grid(box, radius, x.shape[0], None)
-    widths = np.asarray(box.size, dtype=float) / np.asarray(cap.cells_per_axis, dtype=float)
+    searched = cap.coarse_cells_per_axis if cap.two_grids else cap.cells_per_axis
+    widths = np.asarray(box.size, dtype=float) / np.asarray(searched, dtype=float)
     keep = all(
         c == 1 or radius * (1.0 + 4 * _WIDTH_TOL) < w
-        for c, w in zip(cap.cells_per_axis, widths)
+        for c, w in zip(searched, widths)
     )
     quantile = 0.95 if cap.tail_rows > 0 else None
     if keep:
         return _sized(cap.cells_per_axis, x, h, box, cap.support, cap.skin,
-                      capacity_multiplier, minimum=cap, quantile=quantile)
+                      capacity_multiplier, minimum=cap, quantile=quantile,
+                      coarse_cells_per_axis=cap.coarse_cells_per_axis)
+    fine = _fine_grid(nc, x, h, box, cap.support, cap.skin, 1.0, None, 0.9)
+    if fine is not None:
+        return _sized(fine, x, h, box, cap.support, cap.skin, capacity_multiplier,
+                      quantile=quantile, coarse_cells_per_axis=nc)
     return _sized(nc, x, h, box, cap.support, cap.skin, capacity_multiplier,
                   quantile=quantile)
 
@@ -862,7 +1189,7 @@ def _brute_hits(factor, x, h, box):
 
 
 def brute_force(positions, smoothing_length, box: Box, *, support: float,
-                skin: float = 0.1) -> NeighbourList:
+                skin: float = DEFAULT_SKIN) -> NeighbourList:
     """O(N^2) reference list with the same pair criterion and arithmetic as `build`.
 
     Rows are sorted ascending, padded with N, K = the largest neighbour count (at least 1).
@@ -884,7 +1211,7 @@ def brute_force(positions, smoothing_length, box: Box, *, support: float,
     return NeighbourList(
         idx=jnp.asarray(idx),
         count=jnp.asarray(counts, dtype=jnp.int32),
-        overflow=_overflow_geometry(cap, box, max_radius),
+        overflow=_overflow_geometry(cap.cells_per_axis, box, max_radius),
         max_count=jnp.asarray(int(counts.max()) if n else 0, dtype=jnp.int32),
         max_occupancy=jnp.asarray(n, dtype=jnp.int32),
         max_candidates=jnp.asarray(n, dtype=jnp.int32),
@@ -893,4 +1220,8 @@ def brute_force(positions, smoothing_length, box: Box, *, support: float,
         tail_ids=jnp.zeros((0,), jnp.int32),
         tail_idx=jnp.zeros((0, 0), jnp.int32),
         max_tail_rows=jnp.asarray(0, jnp.int32),
+        max_wide_rows=jnp.asarray(0, jnp.int32),
+        max_wide_candidates=jnp.asarray(0, jnp.int32),
+        max_coarse_candidates=jnp.asarray(0, jnp.int32),
+        max_h_growth=jnp.zeros((), h.dtype),
     )

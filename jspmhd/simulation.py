@@ -563,6 +563,8 @@ def _restart_carry(integrator, particles, config, rates, t, step, div_B) -> _Car
 # a new cell grid after h outgrew the cells is sized for this factor times the search radius
 # seen, so that h may grow that much again before the next regrid (and recompile)
 _REGRID_MARGIN = 1.5
+# the widest neighbour skin the host grows to (h may then grow by (1 + skin)^2 per step)
+_MAX_SKIN = 0.5
 
 
 def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier: float,
@@ -590,8 +592,23 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
             f"reaches half the periodic box between t = {float(start_t):.6g} and t = "
             f"{float(carry.t):.6g}; the flow has run away (check u >= 0, or try a smaller "
             "courant number)") from None
-    widths = np.asarray(box.size, dtype=float) / np.asarray(cap.cells_per_axis, dtype=float)
-    if any(c > 1 and seen_radius * (1 + 1e-6) >= w for c, w in zip(cap.cells_per_axis, widths)):
+    searched = cap.coarse_cells_per_axis if cap.two_grids else cap.cells_per_axis
+    widths = np.asarray(box.size, dtype=float) / np.asarray(searched, dtype=float)
+    growth = stats.get("max_h_growth", 0.0)
+    if growth >= cap.skin * (1 - 1e-6):
+        # h outgrew the skin twice in one evaluation (a violent expansion, or a prediction
+        # far off): a wider skin, and everything sized afresh for it
+        skin = min(max(2.0 * cap.skin, 1.5 * growth), _MAX_SKIN)
+        if skin <= cap.skin:
+            raise RuntimeError(
+                f"simulation: h grew by {growth:.3g} in one step beyond its prediction, more "
+                f"than the largest neighbour skin ({_MAX_SKIN}); the flow has run away by t = "
+                f"{float(carry.t):.6g} (try a smaller courant number)")
+        new = _nb.allocate(x, h, box, support=cap.support, skin=skin,
+                           capacity_multiplier=multiplier,
+                           min_cell_width=seen_radius * _REGRID_MARGIN).capacity
+        return _with_capacity(config, new), new
+    if any(c > 1 and seen_radius * (1 + 1e-6) >= w for c, w in zip(searched, widths)):
         # h outgrew the cells: a coarser grid, sized afresh
         new = _nb.allocate(x, h, box, support=cap.support, skin=cap.skin,
                            capacity_multiplier=multiplier,
@@ -606,6 +623,12 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
                    "tail_neighbours": max(new.tail_neighbours, need - new.max_neighbours)}
     else:
         changes = {"max_neighbours": max(new.max_neighbours, need)}
+    if new.two_grids and new.coarse_cells_per_axis == cap.coarse_cells_per_axis:
+        for field, stat in (("wide_rows", "max_wide_rows"),
+                            ("wide_candidates", "max_wide_candidates"),
+                            ("coarse_candidates", "max_coarse_candidates")):
+            changes[field] = max(getattr(new, field),
+                                 _nb._round_up(math.ceil(multiplier * stats.get(stat, 0)), 8))
     if new.cells_per_axis == cap.cells_per_axis:  # occupancies were seen on this grid
         changes["cell_capacity"] = max(new.cell_capacity,
                                        math.ceil(multiplier * stats.get("max_occupancy", 0)))
@@ -621,6 +644,9 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
             grow["tail_neighbours"] = math.ceil(multiplier * cap.tail_neighbours)
         if getattr(cap, "stencil_capacity", None) is not None:
             grow["stencil_capacity"] = math.ceil(multiplier * cap.stencil_capacity)
+        if cap.two_grids:
+            grow.update({f: math.ceil(multiplier * getattr(cap, f))
+                         for f in ("wide_rows", "wide_candidates", "coarse_candidates")})
         new = dataclasses.replace(cap, **grow)
     new = new.capped(x.shape[0])
     if new == cap:
@@ -638,8 +664,10 @@ def _with_capacity(config: Config, capacity) -> Config:
 
 def _describe(cap) -> str:
     tail = (f" + {cap.tail_rows} tail rows of {cap.tail_neighbours}" if cap.tail_rows else "")
+    coarse = (f" + {cap.wide_rows} wide rows on {'x'.join(map(str, cap.coarse_cells_per_axis))}"
+              if cap.two_grids else "")
     return (f"max_neighbours {cap.max_neighbours}{tail}, cell_capacity {cap.cell_capacity}, "
-            f"cells {'x'.join(map(str, cap.cells_per_axis))}")
+            f"cells {'x'.join(map(str, cap.cells_per_axis))}{coarse}")
 
 
 def _to_numpy_rows(rows: dict, valid) -> dict:

@@ -92,12 +92,30 @@ def test_density_rate_matches_jvp_of_density():
 def test_nonconvergence_is_an_error():
     p, cfg = random_state(1, seed=6)
     cfg = cfg.replace(max_density_iterations=1, density_tolerance=1e-14)
-    # a state whose h is far from the solution cannot converge in one step
-    p = jspmhd.Particles(**{**{k: getattr(p, k) for k in (
-        "x", "v", "m", "Brho", "energy", "rho", "pressure", "fixed", "alpha", "alpha_B",
-        "alpha_u")}, "h": p.h * 0.8, "energy_variable": p.energy_variable})
+    # a state whose h is 1% from the solution (inside the skin) cannot converge to 1e-14 in
+    # one step
+    p = _with_h(p, p.h * 0.99)
     with pytest.raises(Exception, match="did not converge"):
         jspmhd.derivatives(p, cfg)
+
+
+def _with_h(p, h):
+    return jspmhd.Particles(**{**{k: getattr(p, k) for k in (
+        "x", "v", "m", "Brho", "energy", "rho", "pressure", "fixed", "alpha", "alpha_B",
+        "alpha_u")}, "h": h, "energy_variable": p.energy_variable})
+
+
+def test_h_beyond_twice_the_skin_is_an_overflow():
+    """h that must grow by more than (1 + skin)^2 (one rebuild inside the evaluation) is not
+    clamped silently: the list overflows and reports the growth it stopped at."""
+    p, cfg = random_state(1, seed=6)
+    skin = cfg.neighbours.skin
+    ok = jspmhd.derivatives(_with_h(p, p.h / (1 + 0.5 * skin) ** 2), cfg)  # within reach
+    assert not bool(ok.overflow)
+    np.testing.assert_allclose(ok.h, jspmhd.derivatives(p, cfg).h, rtol=1e-7)
+    far = jspmhd.derivatives(_with_h(p, p.h * 0.8), cfg.replace(checks="off"))
+    assert bool(far.overflow)
+    assert float(far.neighbours.max_h_growth) >= skin * (1 - 1e-9)
 
 
 def test_float32_state_converges_with_a_dtype_tolerance():
@@ -138,3 +156,22 @@ def test_stopping_rule_bounds_the_error_left():
         assert err <= max(bound, 1e-14), (err, bound)
         iterations.append(int(d.density_info[0]))
     assert iterations[2] < iterations[1]
+
+
+def test_run_widens_a_skin_that_h_outgrows(tmp_path):
+    """A run whose h grows past (1 + skin)^2 of its prediction in one step re-allocates a
+    wider skin and goes on: the result equals a run with a wide skin from the start."""
+    p, cfg = jspmhd.problems.brio_wu(resolution=250)
+    narrow = cfg.replace(neighbours=cfg.neighbours.replace(skin=1e-4))
+    wide = cfg.replace(neighbours=cfg.neighbours.replace(skin=0.03))
+    messages = []
+    final, series = jspmhd.run(p, narrow, 0.004, out=tmp_path / "narrow.h5", progress=False,
+                               log=messages.append)
+    ref, ref_series = jspmhd.run(p, wide, 0.004, out=tmp_path / "wide.h5", progress=False,
+                                 log=None)
+    assert any("re-allocated" in m for m in messages)
+    assert len(series["time"]) == len(ref_series["time"])
+    # the same pairs summed in another order (the lists differ in their skin pairs, which
+    # add zeros): equal to the round-off accumulated over the run's steps
+    np.testing.assert_allclose(final.x, ref.x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(final.energy, ref.energy, rtol=1e-10)

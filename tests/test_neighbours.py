@@ -387,3 +387,58 @@ def test_blocked_distance_test_equals_dense(ndim, periodic, dist, n, unroll, mon
         np.testing.assert_array_equal(np.asarray(getattr(blocked, name)),
                                       np.asarray(getattr(nl, name)), err_msg=name)
     assert_matches_brute_force(blocked, x, h, box)
+
+
+# --------------------------------------------------------------------------------------
+# two grids: fine cells for the typical h, a coarse grid for the few wide particles
+
+TWO_GRID_CASES = [
+    (1, (False,), "clumped", 400),
+    (2, (True, True), "clumped", 1000),
+    (2, (True, False), "clumped", 800),
+    (3, (False, False, False), "clumped", 1500),
+]
+
+
+def two_grid_capacity(x, h, box, monkeypatch, fine_quantile=0.3):
+    monkeypatch.setattr(nb, "_TWO_GRID_SAVING", 0)  # chosen wherever the fine grid is finer
+    cap = nb.size(x, h, box, support=SUPPORT, fine_quantile=fine_quantile)
+    assert cap.two_grids
+    return cap
+
+
+@pytest.mark.parametrize("blocked", [False, True])
+@pytest.mark.parametrize("ndim,periodic,dist,n", TWO_GRID_CASES)
+def test_two_grids_match_brute_force(ndim, periodic, dist, n, blocked, monkeypatch):
+    """Two grids (wide particles left out of the fine cells, searched on the coarse grid)
+    give exactly brute force's pairs, with tail rows, and in blocks of rows too."""
+    x, h, box = make_case(ndim, periodic, dist, n, seed=ndim * 7 + n)
+    cap = two_grid_capacity(x, h, box, monkeypatch)
+    if blocked:
+        monkeypatch.setattr(nb, "_MAX_TEST_ENTRIES", 997)
+    nl = jax.jit(nb.build.__wrapped__, static_argnums=0)(cap, x, h, box)
+    assert int(nl.max_wide_rows) > 0 and int(nl.max_wide_candidates) > 0
+    assert_matches_brute_force(nl, x, h, box)
+
+
+def test_two_grids_flag_every_buffer(monkeypatch):
+    """Each two-grid buffer at the count found holds; one less overflows; h growing past
+    the coarse cells overflows; `reallocate` cures the buffers and keeps the grids."""
+    x, h, box = make_case(2, (True, True), "clumped", 1000, seed=3)
+    cap = two_grid_capacity(x, h, box, monkeypatch)
+    nl = nb.build(cap, x, h, box)
+    exact = cap.replace(wide_rows=int(nl.max_wide_rows),
+                        wide_candidates=int(nl.max_wide_candidates),
+                        coarse_candidates=int(nl.max_coarse_candidates))
+    assert not bool(nb.build(exact, x, h, box).overflow)
+    for name in ("wide_rows", "wide_candidates", "coarse_candidates"):
+        small = exact.replace(**{name: getattr(exact, name) - 1})
+        bad = nb.build(small, x, h, box)
+        assert bool(bad.overflow), name
+        cured = nb.reallocate(bad, x, h, box)
+        assert not bool(cured.overflow)
+        assert cured.capacity.coarse_cells_per_axis == cap.coarse_cells_per_axis
+        assert cured.capacity.cells_per_axis == cap.cells_per_axis
+    widths = 1.0 / np.asarray(cap.coarse_cells_per_axis)
+    grown = h * 1.01 * widths.min() / (cap.radius_factor * h.max())
+    assert bool(nb.build(cap, x, grown, box).overflow)
