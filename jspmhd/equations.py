@@ -114,17 +114,12 @@ def _with_rebuild(particles, config, nlist, attempt):
     tells the host to widen the skin."""
     first = attempt(nlist, particles.h)
 
-    def rebuild(state):
+    def rebuild(state):  # also returns the h the new list is built for
         h = jax.lax.stop_gradient(state[-1].h)
-        return attempt(_nb.build(config.neighbours, particles.x, h, config.box), h)
+        return attempt(_nb.build(config.neighbours, particles.x, h, config.box), h), h
 
-    def keep(state):
-        return state
-
-    # the h each list was built for, to measure the solve's growth beyond it
-    out, h_built = jax.lax.cond(first[-1].info[2] > 0,
-                                lambda s: (rebuild(s), jax.lax.stop_gradient(s[-1].h)),
-                                lambda s: (keep(s), particles.h), first)
+    out, h_built = jax.lax.cond(first[-1].info[2] > 0, rebuild,
+                                lambda s: (s, particles.h), first)
     dens = out[-1]
     growth = jnp.max(jax.lax.stop_gradient(dens.h) / h_built) - 1.0
     nl = out[0]

@@ -72,7 +72,6 @@ __all__ = [
     "NeighbourList",
     "allocate",
     "brute_force",
-    "candidates_per_particle",
     "size",
     "build",
     "reallocate",
@@ -347,14 +346,14 @@ def _layout(t: int):
     """Static layout of a particle's ``t`` candidate slots and of its packed hit words.
 
     The ``t`` candidate slots (e.g. the contents of the stencil cells, concatenated in stencil
-    order) are spread evenly over ``n_words = ceil(T / 64)`` 64-bit words (32-bit words with
+    order) are spread evenly over ``n_words = ceil(t / 64)`` 64-bit words (32-bit words with
     x64 off) of ``bits`` bits,
     each made of one or two chunks of ``chunk <= 32`` bits (so that no reduction is longer
     than 32, which XLA:CPU would rewrite into a slow reduce-window); bit ``b`` of word ``w``
     is candidate ``w * bits + b``.
 
     Returns:
-        dict with n_slots (= n_words * bits >= T), chunk, n_words and bits.
+        dict with n_slots (= n_words * bits >= t), chunk, n_words and bits.
     """
     n_words = math.ceil(t / _word_bits())
     per_word = math.ceil(math.ceil(t / n_words) / 32)  # chunks per word: 1 or 2
@@ -599,6 +598,21 @@ def _table_lookup(table, n_slots):
     return lookup
 
 
+def _two_section_lookup(fine_ids, wide_ids):
+    """A `_compact` lookup into two id tables side by side, (C + 1, S1) keyed by the rows'
+    fine cells and (C2 + 1, S2) keyed by their coarse cells: slot s < S1 is in the first."""
+    n_fine, n_wide = fine_ids.shape[1], wide_ids.shape[1]
+    fine = _table_lookup(fine_ids, n_fine)
+    wide = _table_lookup(wide_ids, n_wide)
+
+    def lookup(keys, flat):
+        in_fine = flat < n_fine
+        return jnp.where(in_fine, fine(keys[:1], jnp.minimum(flat, n_fine - 1)),
+                         wide(keys[1:], jnp.clip(flat - n_fine, 0, n_wide - 1)))
+
+    return lookup
+
+
 @jax.jit
 def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) -> NeighbourList:
     """Build the neighbour list with the fixed sizes of ``capacity`` (pure; jit-able).
@@ -674,9 +688,9 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         rs_fine = jnp.where(wide_s, 0.0, rs)
     else:
         xs_fine, rs_fine = xs, rs
-    tables = [([xs_fine[d][cand] for d in range(ndim)], rs_fine[cand])]
-    tables = materialise(tables, n_cand[0] >= 0)
-    cand_id = materialise(ids[cand], n_cand[0] >= 0)
+    tables, cand_id, xs, rs = materialise(
+        ([([xs_fine[d][cand] for d in range(ndim)], rs_fine[cand])], ids[cand], xs, rs),
+        n_cand[0] >= 0)
     # the particle itself is candidate t_self of its own cell (the centre stencil cell)
     iota = jnp.arange(n, dtype=jnp.int32)
     t_self = sten_begin[cell_s, nbr.shape[1] // 2] + iota - start[cell_s]
@@ -711,14 +725,7 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
                                   n_cand_w[0] >= 0))
         cand_w_id = materialise(wid[cand_w], n_cand_w[0] >= 0)
         own_cells.append(cell_c[order])
-        fine_table, wide_table = cand_id.reshape(-1), cand_w_id.reshape(-1)
-
-        def lookup(keys, flat):  # noqa: F811 (fine section, then the wide section)
-            in_fine = flat < n_fine
-            f = fine_table[keys[0][:, None] * n_fine + jnp.minimum(flat, n_fine - 1)]
-            w = wide_table[keys[1][:, None] * slots_w + jnp.clip(flat - n_fine, 0,
-                                                                 slots_w - 1)]
-            return jnp.where(in_fine, f, w)
+        lookup = _two_section_lookup(cand_id, cand_w_id)
 
     # 3. distances, particles in sorted order against their candidates: (N, n_slots),
     #    packed into hit words (N, n_words); in blocks of rows where (N, n_slots) is large
@@ -827,15 +834,6 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         max_coarse_candidates=extra.get("max_coarse_candidates", zero),
         max_h_growth=jnp.zeros((), h.dtype),
     )
-
-
-def candidates_per_particle(capacity: NeighbourCapacity) -> int:
-    """Distance tests per particle of one `build` with this capacity (the slots of its
-    candidate list; with two grids, both sections)."""
-    slots = _layout(capacity.candidates())["n_slots"]
-    if capacity.two_grids:
-        slots += capacity.wide_candidates
-    return slots
 
 
 def update(nlist: NeighbourList, positions, smoothing_length, box: Box) -> NeighbourList:
@@ -1149,7 +1147,6 @@ def reallocate(
     x = jnp.asarray(positions)
     h = jnp.asarray(smoothing_length, dtype=x.dtype)
     radius = cap.radius_factor * float(jnp.max(h))
-    nc = _grid(box, radius, x.shape[0], None)
     searched = cap.coarse_cells_per_axis if cap.two_grids else cap.cells_per_axis
     widths = np.asarray(box.size, dtype=float) / np.asarray(searched, dtype=float)
     keep = all(
@@ -1161,12 +1158,9 @@ def reallocate(
         return _sized(cap.cells_per_axis, x, h, box, cap.support, cap.skin,
                       capacity_multiplier, minimum=cap, quantile=quantile,
                       coarse_cells_per_axis=cap.coarse_cells_per_axis)
-    fine = _fine_grid(nc, x, h, box, cap.support, cap.skin, 1.0, None, 0.9)
-    if fine is not None:
-        return _sized(fine, x, h, box, cap.support, cap.skin, capacity_multiplier,
-                      quantile=quantile, coarse_cells_per_axis=nc)
-    return _sized(nc, x, h, box, cap.support, cap.skin, capacity_multiplier,
-                  quantile=quantile)
+    fresh = size(x, h, box, support=cap.support, skin=cap.skin,
+                 capacity_multiplier=capacity_multiplier, quantile=quantile)
+    return build(fresh, x, h, box)
 
 
 # --------------------------------------------------------------------------------------
