@@ -1,7 +1,7 @@
 """The hand-coded SPMHD right-hand side: `derivatives(particles, config)`.
 
 One evaluation: neighbour list (cell list, rebuilt inside), h and rho by Newton-Raphson
-(with one rebuild if h outgrows the list's skin), the SPH gradient estimates for the switches,
+(the list overflows if h outgrows its skin), the SPH gradient estimates for the switches,
 then the momentum (13), induction (17), energy (16 or thermal) equations, the tensile
 correction (14-15), the dissipation terms and the switch rates. The formulas live in
 `momentum`, `induction`, `energy`, `tensile`, `dissipation`, `gradients` and `switches`.
@@ -106,37 +106,28 @@ def internal_energy(particles: Particles, rho: Array) -> Array:
     )
 
 
-def _with_rebuild(particles, config, nlist, attempt):
-    """``attempt(nlist, h0)``, and once more on a list rebuilt for its h (inside
-    ``lax.cond``) if h outgrew the skin; attempt returns a tuple whose first entry is the
-    list and whose last is the `DensityResult`. If h still outgrows the skin of the rebuilt
-    list, that list is marked ``overflow`` (the step is not taken) and its ``max_h_growth``
-    tells the host to widen the skin."""
-    first = attempt(nlist, particles.h)
-
-    def rebuild(state):  # also returns the h the new list is built for
-        h = jax.lax.stop_gradient(state[-1].h)
-        return attempt(_nb.build(config.neighbours, particles.x, h, config.box), h), h
-
-    out, h_built = jax.lax.cond(first[-1].info[2] > 0, rebuild,
-                                lambda s: (s, particles.h), first)
-    dens = out[-1]
-    growth = jnp.max(jax.lax.stop_gradient(dens.h) / h_built) - 1.0
-    nl = out[0]
-    nl = eqx.tree_at(lambda n: (n.overflow, n.max_h_growth), nl,
-                     (nl.overflow | (dens.info[2] > 0), growth.astype(nl.max_h_growth.dtype)))
-    return (nl,) + tuple(out[1:])
+def _flag_outgrown_list(particles, nlist, dens):
+    """The list ``nlist`` (built for ``particles.h``) marked ``overflow`` if the h solve
+    ``dens`` stopped at the upper bound of its skin, with ``max_h_growth`` the largest
+    relative growth of h beyond the h the list was built for. The step is then not taken and
+    the host re-allocates a wider skin (`jspmhd.simulation`); a rebuild inside the
+    evaluation would cover this too, but it doubles the density solve's compiled code for a
+    case that the 3% skin makes rare (measured growths: <= 1.9% in the standard runs)."""
+    growth = jnp.max(jax.lax.stop_gradient(dens.h) / particles.h) - 1.0
+    return eqx.tree_at(lambda n: (n.overflow, n.max_h_growth), nlist,
+                       (nlist.overflow | (dens.info[2] > 0),
+                        growth.astype(nlist.max_h_growth.dtype)))
 
 
 def solve_state_density(
     particles, config, nlist
 ) -> tuple[_nb.NeighbourList, Pairs, Array, DensityResult]:
     """Neighbour list, pair geometry, neighbour masses and the h/rho solve of a state on the
-    dense list (`NeighbourList.dense`, the layout of the Lagrangian), with one rebuild of
-    the list (inside ``lax.cond``) if h outgrows its skin."""
-    x, m = particles.x, particles.m
-    return _with_rebuild(particles, config, nlist,
-                         lambda nl, h0: (nl, *density_on_list(x, m, nl.dense(), h0, config)))
+    dense list (`NeighbourList.dense`, the layout of the Lagrangian); the list is marked
+    ``overflow`` if h outgrows its skin."""
+    pairs, m_b, dens = density_on_list(particles.x, particles.m, nlist.dense(), particles.h,
+                                       config)
+    return _flag_outgrown_list(particles, nlist, dens), pairs, m_b, dens
 
 
 _UNCONVERGED = ("density: the smoothing-length iteration did not converge (h = hfact "
@@ -150,9 +141,8 @@ def _solved_state(particles: Particles, config: Config) -> dict:
     ``nlist`` and ``density``)."""
     cap = config.neighbours
     nlist = _nb.build(cap, particles.x, particles.h, config.box)
-    x, m = particles.x, particles.m
-    nlist, dens = _with_rebuild(particles, config, nlist,
-                                lambda nl, h0: (nl, density_on_rows(x, m, nl, h0, config)))
+    dens = density_on_rows(particles.x, particles.m, nlist, particles.h, config)
+    nlist = _flag_outgrown_list(particles, nlist, dens)
     h = dens.h
     if config.checks == "raise":
         h = eqx.error_if(

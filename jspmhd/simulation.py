@@ -563,7 +563,7 @@ def _restart_carry(integrator, particles, config, rates, t, step, div_B) -> _Car
 # a new cell grid after h outgrew the cells is sized for this factor times the search radius
 # seen, so that h may grow that much again before the next regrid (and recompile)
 _REGRID_MARGIN = 1.5
-# the widest neighbour skin the host grows to (h may then grow by (1 + skin)^2 per step)
+# the widest neighbour skin the host grows to (h may then grow by 1 + skin per step)
 _MAX_SKIN = 0.5
 
 
@@ -596,9 +596,10 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
     widths = np.asarray(box.size, dtype=float) / np.asarray(searched, dtype=float)
     growth = stats.get("max_h_growth", 0.0)
     if growth >= cap.skin * (1 - 1e-6):
-        # h outgrew the skin twice in one evaluation (a violent expansion, or a prediction
-        # far off): a wider skin, and everything sized afresh for it
-        skin = min(max(2.0 * cap.skin, 1.5 * growth), _MAX_SKIN)
+        # h outgrew the skin in one evaluation (a violent expansion, or a prediction far
+        # off; the solve stops at the skin, so the growth needed is not known): twice the
+        # skin, at least the default, and everything sized afresh for it
+        skin = min(max(2.0 * cap.skin, _nb.DEFAULT_SKIN), _MAX_SKIN)
         if skin <= cap.skin:
             raise RuntimeError(
                 f"simulation: h grew by {growth:.3g} in one step beyond its prediction, more "

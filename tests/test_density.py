@@ -105,12 +105,12 @@ def _with_h(p, h):
         "alpha_u")}, "h": h, "energy_variable": p.energy_variable})
 
 
-def test_h_beyond_twice_the_skin_is_an_overflow():
-    """h that must grow by more than (1 + skin)^2 (one rebuild inside the evaluation) is not
-    clamped silently: the list overflows and reports the growth it stopped at."""
+def test_h_beyond_the_skin_is_an_overflow():
+    """h that must grow by more than 1 + skin is not clamped silently: the list overflows
+    and reports the growth it stopped at."""
     p, cfg = random_state(1, seed=6)
     skin = cfg.neighbours.skin
-    ok = jspmhd.derivatives(_with_h(p, p.h / (1 + 0.5 * skin) ** 2), cfg)  # within reach
+    ok = jspmhd.derivatives(_with_h(p, p.h / (1 + 0.5 * skin)), cfg)  # within reach
     assert not bool(ok.overflow)
     np.testing.assert_allclose(ok.h, jspmhd.derivatives(p, cfg).h, rtol=1e-7)
     far = jspmhd.derivatives(_with_h(p, p.h * 0.8), cfg.replace(checks="off"))
@@ -159,8 +159,8 @@ def test_stopping_rule_bounds_the_error_left():
 
 
 def test_run_widens_a_skin_that_h_outgrows(tmp_path):
-    """A run whose h grows past (1 + skin)^2 of its prediction in one step re-allocates a
-    wider skin and goes on: the result equals a run with a wide skin from the start."""
+    """A run whose h grows past 1 + skin of its prediction in one step re-allocates a wider
+    skin and goes on: the result equals a run with a wide skin from the start."""
     p, cfg = jspmhd.problems.brio_wu(resolution=250)
     narrow = cfg.replace(neighbours=cfg.neighbours.replace(skin=1e-4))
     wide = cfg.replace(neighbours=cfg.neighbours.replace(skin=0.03))

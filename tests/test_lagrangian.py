@@ -170,8 +170,9 @@ def test_total_energy_rate_by_jvp(state):
 def test_jax_grad_through_constrained_energy_is_finite_at_coincident_particles():
     """Gradients are safe at r = 0 (two particles on top of each other)."""
     p, cfg = random_state(2, seed=34)
-    x = p.x.at[1].set(p.x[0])
-    p = eqx.tree_at(lambda q: q.x, p, x)
+    # particle 1 moved onto particle 0, with h and rho solved for the new positions
+    p, cfg = jspmhd.make_particles(cfg, p.x.at[1].set(p.x[0]), p.m, v=p.v, B=p.B,
+                                   P=p.pressure, h=p.h)
     acc = lagrangian.accelerations(p, cfg.ideal())
     assert bool(jnp.all(jnp.isfinite(acc)))
 

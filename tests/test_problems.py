@@ -229,8 +229,8 @@ def test_shock_tube_inflow_keeps_a_uniform_stream_uniform():
     np.testing.assert_allclose(np.asarray(q.v)[inside, 0], 1.0, atol=2e-3)
     # without drifting the fixed particles the inflow end starves (h runs away there and
     # the neighbour list overflows: checks="off" returns that state instead of re-running;
-    # with the old 10% skin, so that h can run away far enough before the list overflows)
-    wide = cfg.neighbours.replace(skin=0.1)
+    # with a 21% skin, so that h can run away far enough before the list overflows)
+    wide = cfg.neighbours.replace(skin=0.21)
     still = simulate(p, cfg.replace(drift_fixed=False, checks="off", neighbours=wide),
                      0.2).particles
     assert float(np.min(np.asarray(still.rho)[inside])) < 0.9
