@@ -14,7 +14,9 @@ import numpy as np
 
 OVERFLOW = ("the neighbour list overflowed (a buffer of config.neighbours is too small for "
             "this state); size it with jspmhd.ensure_neighbours(particles, "
-            "config.replace(neighbours=None)), or use jspmhd.run, which re-allocates")
+            "config.replace(neighbours=None)), or use jspmhd.run, which re-allocates; if "
+            "the positions moved since h was solved (h may then need to grow past the "
+            "list's skin), solve h again with jspmhd.make_particles")
 
 
 def is_concrete(tree) -> bool:
