@@ -57,8 +57,8 @@ def initialize(coordinator_address: str | None = None, num_processes: int | None
     if jax.config.jax_platforms in (None, "", "cpu") or "cpu" in str(jax.config.jax_platforms):
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
         # no persistent compilation cache here: with the steps loaded from it, the gloo
-        # collectives of a 2-process CPU run hung (every time, in the test of this); each
-        # process compiles afresh
+        # collectives of the 2-process CPU test hung (twice in two tries from a warm
+        # cache; from a cold one it passes); each process compiles afresh
         jax.config.update("jax_enable_compilation_cache", False)
     jax.distributed.initialize(coordinator_address=coordinator_address,
                                num_processes=num_processes, process_id=process_id, **kwargs)
