@@ -110,7 +110,7 @@ def solve_smoothing_length(kernel: AbstractKernel, ndim: int, tolerance: float,
         (h (N,), info (3,)): info = (iterations, bound on the max relative error of h left
         after the last step (its change, or _QUADRATIC change^2 where Newton converges
         quadratically),
-        1.0 if some h sits at ``h_upper`` (the list must be rebuilt) else 0.0).
+        1.0 if some h sits at ``h_upper`` (h outgrew the list: it overflows) else 0.0).
     """
     return _solve(kernel, ndim, tolerance, max_iterations, _rows(r, m_b), m, hfact, h0,
                   h_upper)

@@ -86,9 +86,9 @@ _WIDTH_TOL = 1e-9
 #: for the h predicted from dlnrho/dt, so the skin only has to hold the h solve's change from
 #: that prediction (at most 1.9% measured on Brio-Wu, Orszag-Tang and the blast wave; a
 #: list that h outgrows is marked overflow, and the run gets a wider skin from the host).
-#: Pairs in the skin cost work in every pair pass but add
-#: nothing (the kernel is zero there): 0.03 instead of 0.1 cuts the slots per particle by
-#: 14% on Orszag-Tang 128^2 and the blast wave and by 33% on Brio-Wu.
+#: Pairs in the skin cost work in every pair pass but add nothing (the kernel is zero
+#: there): 0.03 instead of 0.1 cuts the slots per particle by 14% on Orszag-Tang 128^2 and
+#: the blast wave and by 33% on Brio-Wu.
 DEFAULT_SKIN = 0.03
 _WORD_BITS = 64
 

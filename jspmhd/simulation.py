@@ -602,8 +602,9 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
         skin = min(max(2.0 * cap.skin, _nb.DEFAULT_SKIN), _MAX_SKIN)
         if skin <= cap.skin:
             raise RuntimeError(
-                f"simulation: h grew by {growth:.3g} in one step beyond its prediction, more "
-                f"than the largest neighbour skin ({_MAX_SKIN}); the flow has run away by t = "
+                f"simulation: h grew by more than {cap.skin:.3g} in one step beyond its "
+                f"prediction, with the largest neighbour skin ({_MAX_SKIN}); the flow has run "
+                f"away by t = "
                 f"{float(carry.t):.6g} (try a smaller courant number)")
         new = _nb.allocate(x, h, box, support=cap.support, skin=skin,
                            capacity_multiplier=multiplier,
