@@ -28,7 +28,7 @@ from bench_rhs import _time  # noqa: E402  (best of n after a warm-up call)
 
 import jspmhd  # noqa: E402
 from jspmhd.integrate import Leapfrog  # noqa: E402
-from jspmhd.simulation import _initial_carry, _take_step, _unchecked  # noqa: E402
+from jspmhd.simulation import _pending_carry, _take_step, _unchecked  # noqa: E402
 
 DEFAULT_CASES = "2d:128,2d:512,2d:1024,3d:64,3d:128"
 
@@ -64,9 +64,10 @@ def measure(ndim: int, n: int, dtype: str, repeats: int) -> dict:
     rhs = jax.jit(lambda p, c: jspmhd.equations._derivatives(p, c).dvdt)
     t_rhs = _time(lambda: rhs(particles, config), repeats)
     integrator = Leapfrog()
-    carry = jax.jit(_initial_carry, static_argnums=0)(integrator, particles, config,
-                                                      jnp.asarray(0.0), jnp.asarray(0))
     step = jax.jit(lambda c, cfg: _take_step(integrator, cfg, c, c.rates.dt, c.t + c.rates.dt))
+    # the step program does the initial evaluation of a pending state (one compile)
+    carry = step(_pending_carry(integrator, particles, config, jnp.asarray(0.0),
+                                jnp.asarray(0)), config)
     t_step = _time(lambda: step(carry, config).particles.x, repeats)
     device = jax.devices()[0]
     return {"case": f"{ndim}D {n}^{ndim}", "n": particles.n, "dtype": dtype,

@@ -34,7 +34,7 @@ from jspmhd import lagrangian  # noqa: E402
 from jspmhd import neighbours as nb  # noqa: E402
 from jspmhd.density import density_on_list  # noqa: E402
 from jspmhd.integrate import Leapfrog  # noqa: E402
-from jspmhd.simulation import _initial_carry, _take_step  # noqa: E402
+from jspmhd.simulation import _pending_carry, _take_step  # noqa: E402
 
 
 def _time(fn, repeats):
@@ -77,10 +77,11 @@ def breakdown(particles, config, repeats) -> dict:
     to_gradients = eqx.filter_jit(
         lambda p, c: jeq._gradient_pass(p, c, jeq._solved_state(p, c)))
     integrator = Leapfrog()
-    carry = eqx.filter_jit(_initial_carry)(integrator, particles, config,
-                                           jnp.asarray(0.0, particles.x.dtype), 0)
     step = eqx.filter_jit(lambda c: _take_step(integrator, config, c, c.rates.dt,
                                                c.t + c.rates.dt))
+    # the step program does the initial evaluation of a pending state (one compile)
+    carry = step(_pending_carry(integrator, particles, config,
+                                jnp.asarray(0.0, particles.x.dtype), 0))
     out = dict(
         n=particles.n, compile=compile_s,
         build=_time(lambda: build(particles.x, particles.h), repeats),

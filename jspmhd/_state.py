@@ -79,8 +79,12 @@ class Box(eqx.Module):
     def wrap(self, x: Array) -> Array:
         """Map positions (..., ndim) into [lower, upper) on periodic axes."""
         per = jnp.asarray(self.periodic)
-        wrapped = self.lower + jnp.mod(x - self.lower, self.size)
-        return jnp.where(per, wrapped, x)
+        lower, upper = jnp.asarray(self.lower), jnp.asarray(self.upper)
+        inside = (x >= lower) & (x < upper)
+        wrapped = lower + jnp.mod(x - lower, self.size)
+        # positions already in the box are kept bit for bit (lower + mod(x - lower) moves
+        # them by an ulp when lower != 0)
+        return jnp.where(per & ~inside, wrapped, x)
 
 
 class Particles(eqx.Module):

@@ -23,6 +23,7 @@ import abc
 import dataclasses
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
@@ -177,6 +178,32 @@ class AbstractIntegrator(eqx.Module):
             (state at t + dt, `Rates` to carry into the next step, the `Derivatives` of this
             step's evaluation; its ``overflow`` flag says whether the step is valid).
         """
+
+    def step_or_init(
+        self, particles: Particles, rates: Rates, dt, config: Config, initialise
+    ) -> tuple[Particles, Rates, Derivatives]:
+        """``init(particles)`` where ``initialise`` is True, else ``step``, with ONE
+        right-hand-side evaluation in the traced program.
+
+        A loop that starts with its initial evaluation as a first slot compiles the
+        evaluation once instead of twice (an init before the loop and a step in it); the
+        evaluation is most of the compile time of a run. The initial evaluation is a step of
+        dt = 0 from zero rates, which evaluates the rates at the given state for any explicit
+        one-evaluation integrator (kick and drift by 0 leave the state as it is, `drift`'s
+        wrap keeps positions inside the box bit for bit); the returned state is
+        ``init``'s exactly. An integrator for which a zero step evaluates elsewhere
+        overrides this method.
+
+        Args: as `step`; initialise: bool scalar (may be traced).
+
+        Returns: as `step` (as `init` where ``initialise``).
+        """
+        dt = jnp.where(initialise, jnp.zeros_like(dt), dt)
+        rates = jax.tree.map(lambda r: jnp.where(initialise, jnp.zeros_like(r), r), rates)
+        new, new_rates, deriv = self.step(particles, rates, dt, config)
+        start = with_cache(particles, deriv, config)
+        new = jax.tree.map(lambda a, b: jnp.where(initialise, a, b), start, new)
+        return new, new_rates, deriv
 
 
 class Leapfrog(AbstractIntegrator):

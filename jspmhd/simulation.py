@@ -25,6 +25,12 @@ evaluation (the integrator carries the rates of the previous one, see
 Every step is wrapped in ``jax.checkpoint``: reverse mode stores one state per step and
 recomputes the evaluation in the backward pass.
 
+The initial evaluation is not a separate call before the loop: the loop starts from a
+"pending" state and its first slot evaluates the rates there (a step of dt = 0,
+`jspmhd.integrate.AbstractIntegrator.step_or_init`). A compiled run, forward or reverse,
+then holds the right-hand side once instead of twice; that is 25-45% of its compile time,
+and `run` compiles one program, the chunk, where it compiled an init program as well.
+
 Differentiate with respect to a state with ``eqx.filter_grad`` (`Particles` holds the bool
 ``fixed`` mask) or with respect to float leaves of the config, e.g.
 ``jax.grad(lambda eps: loss(simulate(p, config.replace(tensile_eps=eps), T, n_steps=k)))``.
@@ -76,7 +82,9 @@ class _Carry(eqx.Module):
     evaluation, neighbour-overflow flag and list statistics (the maxima of the ``max_*``
     fields of `jspmhd.neighbours.NeighbourList`, since the last reset), the flag of an h solve
     that did not converge (on a valid list) since the last reset, and the diagnostics row of
-    the current state."""
+    the current state; ``pending`` (bool scalar) is True until the initial evaluation has
+    been done (in the first slot of the loop, by `_take_step`, so that a compiled loop holds
+    one evaluation: `AbstractIntegrator.step_or_init`)."""
 
     particles: Particles
     rates: Rates
@@ -87,6 +95,7 @@ class _Carry(eqx.Module):
     nb_stats: dict
     row: dict
     unconverged: Array
+    pending: Array
 
 
 class SimulationResult(eqx.Module):
@@ -142,8 +151,33 @@ def _row(particles, config, deriv, t, step, dt) -> dict:
 
 
 def _initial_carry(integrator, particles, config, t0, step0) -> _Carry:
+    """The loop state after the initial evaluation, done on its own (the reference for
+    `_pending_carry`, and the shapes of the placeholders)."""
     particles, rates, deriv = integrator.init(particles, config)
     return _make_carry(particles, rates, deriv, config, t0, step0, 0.0)
+
+
+def _placeholder_carry(integrator, particles, config, t, step, rates=None, div_B=None,
+                       pending=True) -> _Carry:
+    """A loop state without an evaluation: zero rates (or ``rates``), diagnostics row and
+    list statistics (traced shapes only, nothing is evaluated)."""
+    shapes = jax.eval_shape(_initial_carry, integrator, particles, config, t, step)
+    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
+                         (shapes.row, shapes.nb_stats, shapes.rates, shapes.div_B))
+    dtype = particles.x.dtype
+    return _Carry(
+        particles=particles, rates=zeros[2] if rates is None else rates,
+        t=jnp.asarray(t, dtype), step=jnp.asarray(step, jnp.int32),
+        div_B=zeros[3] if div_B is None else jnp.asarray(div_B, dtype),
+        overflow=jnp.zeros((), bool), nb_stats=zeros[1], row=zeros[0],
+        unconverged=jnp.zeros((), bool), pending=jnp.asarray(pending, bool),
+    )
+
+
+def _pending_carry(integrator, particles, config, t0, step0) -> _Carry:
+    """The loop state before the initial evaluation: the first slot of a loop (`_take_step`)
+    turns it into `_initial_carry`'s state, with the same compiled evaluation as the steps."""
+    return _placeholder_carry(integrator, particles, config, t0, step0)
 
 
 def _nb_stats(nlist) -> dict:
@@ -166,25 +200,34 @@ def _make_carry(particles, rates, deriv, config, t, step, dt, previous=None) -> 
         particles=particles, rates=rates, t=jnp.asarray(t, dtype),
         step=jnp.asarray(step, jnp.int32), div_B=deriv.gradients.div_B, overflow=overflow,
         nb_stats=stats, row=_row(particles, config, deriv, t, step, dt),
-        unconverged=unconverged,
+        unconverged=unconverged, pending=jnp.zeros((), bool),
     )
 
 
 def _take_step(integrator, config, carry: _Carry, dt, t) -> _Carry:
-    particles, rates, deriv = integrator.step(carry.particles, carry.rates, dt, config)
-    return _make_carry(particles, rates, deriv, config, t, carry.step + 1, dt, previous=carry)
+    """One step of ``dt`` to time ``t``; for a pending carry the initial evaluation instead
+    (no step: t, the step counter and the state stay, the rates are computed)."""
+    pending = carry.pending
+    dt = jnp.where(pending, jnp.zeros_like(dt), dt)
+    t = jnp.where(pending, carry.t, t)
+    particles, rates, deriv = integrator.step_or_init(carry.particles, carry.rates, dt, config,
+                                                      pending)
+    step = carry.step + jnp.where(pending, 0, 1).astype(carry.step.dtype)
+    return _make_carry(particles, rates, deriv, config, t, step, dt, previous=carry)
 
 
 def _advance_adaptive(integrator, config, carry: _Carry, t1, length: int,
                       stop_on_overflow: bool = False):
     """Up to ``length`` adaptive steps toward ``t1``; slots after reaching it are skipped.
 
-    With ``stop_on_overflow`` a step whose neighbour list overflowed is not taken: the carry
-    stays at the last valid state, with ``overflow`` set and the list statistics of the
-    failed evaluation (for re-allocation), and the remaining slots are skipped, so that the
-    host can grow the buffers and go on from there without redoing any valid step.
+    A first slot (slot 0 of ``length + 1``) does the initial evaluation of a pending carry
+    and is skipped otherwise. With ``stop_on_overflow`` a step whose neighbour list
+    overflowed is not taken: the carry stays at the last valid state, with ``overflow`` set
+    and the list statistics of the failed evaluation (for re-allocation), and the remaining
+    slots are skipped, so that the host can grow the buffers and go on from there without
+    redoing any valid step.
 
-    Returns: (carry, (rows stacked (length, ...), valid (length,) bool)).
+    Returns: (carry, (rows stacked (length + 1, ...), valid (length + 1,) bool)).
     """
     t1 = jnp.asarray(t1, carry.t.dtype)
 
@@ -199,8 +242,8 @@ def _advance_adaptive(integrator, config, carry: _Carry, t1, length: int,
     def skip(c, config):
         return c
 
-    def body(c, _):
-        active = c.t < t1
+    def body(c, i):
+        active = jnp.where(i < 0, c.pending, c.t < t1)
         if stop_on_overflow:
             active = active & ~c.overflow
         new = jax.lax.cond(active, do, skip, c, config)
@@ -211,13 +254,15 @@ def _advance_adaptive(integrator, config, carry: _Carry, t1, length: int,
             active = active & ~failed
         return new, (new.row, active)
 
-    return jax.lax.scan(body, carry, None, length=length)
+    return jax.lax.scan(body, carry, jnp.arange(-1, length))
 
 
 def _advance_fixed(integrator, config, carry: _Carry, t1, n_steps: int):
-    """Exactly ``n_steps`` equal steps from ``carry.t`` to ``t1``.
+    """Exactly ``n_steps`` equal steps from ``carry.t`` to ``t1``, after a first slot that
+    does the initial evaluation of a pending carry (and is skipped otherwise).
 
-    Returns: (carry, (rows stacked (n_steps, ...), valid (n_steps,) all True)).
+    Returns: (carry, (rows stacked (n_steps + 1, ...), valid (n_steps + 1,) bool: slot 0
+    valid only where it evaluated)).
     """
     t0 = carry.t
     t1 = jnp.asarray(t1, t0.dtype)
@@ -228,11 +273,15 @@ def _advance_fixed(integrator, config, carry: _Carry, t1, n_steps: int):
         t = jnp.where(i == n_steps - 1, t1, t0 + (i + 1) * dt)
         return _take_step(integrator, config, c, dt, t)
 
-    def body(c, i):
-        new = do(c, i, config)
-        return new, (new.row, jnp.asarray(True))
+    def skip(c, i, config):
+        return c
 
-    return jax.lax.scan(body, carry, jnp.arange(n_steps))
+    def body(c, i):
+        active = (i >= 0) | c.pending
+        new = jax.lax.cond(active, do, skip, c, i, config)
+        return new, (new.row, active)
+
+    return jax.lax.scan(body, carry, jnp.arange(-1, n_steps))
 
 
 def _reset(carry: _Carry) -> _Carry:
@@ -247,8 +296,8 @@ def _reset(carry: _Carry) -> _Carry:
 @eqx.filter_jit
 def _simulate_jit(integrator, particles, config, t0, times, n_steps, max_steps, snapshots,
                   stop_on_overflow=False):
-    carry = _initial_carry(integrator, particles, config, t0, 0)
-    row0 = carry.row
+    # the initial evaluation is slot 0 of the first interval (one evaluation compiled)
+    carry = _pending_carry(integrator, particles, config, t0, 0)
 
     def interval(c, t1):
         if n_steps is None:
@@ -261,12 +310,12 @@ def _simulate_jit(integrator, particles, config, t0, times, n_steps, max_steps, 
 
     carry, (snaps, reached, rows, valid) = jax.lax.scan(interval, carry, times)
 
-    def flat(first, stacked):
-        stacked = stacked.reshape((-1,) + stacked.shape[2:])
-        return jnp.concatenate([first[None], stacked.astype(first.dtype)])
+    def flat(stacked):  # row 0: the initial evaluation; then the step slots of each interval
+        steps = stacked[:, 1:].reshape((-1,) + stacked.shape[2:])
+        return jnp.concatenate([stacked[0, :1], steps])
 
-    diag = {k: flat(row0[k], rows[k]) for k in row0}
-    diag["valid"] = flat(jnp.asarray(True), valid)
+    diag = {k: flat(v) for k, v in rows.items()}
+    diag["valid"] = flat(valid)
     return SimulationResult(
         particles=carry.particles, rates=carry.rates, t=carry.t, steps=carry.step,
         overflow=carry.overflow, complete=jnp.all(reached == times), times=times,
@@ -506,7 +555,7 @@ _COMPILED: dict = {}
 
 
 class _Compiled:
-    """AOT-compiled init/chunk functions, cached per (function, static arguments, shapes) for
+    """AOT-compiled chunk functions, cached per (function, static arguments, shapes) for
     the whole session; ``compile_time`` sums the compilations done through this instance."""
 
     def __init__(self):
@@ -549,15 +598,8 @@ def _chunk_fn(integrator, config, carry, t1, length):
 
 def _restart_carry(integrator, particles, config, rates, t, step, div_B) -> _Carry:
     """A loop state from stored values (the diagnostics row is a placeholder)."""
-    shapes = jax.eval_shape(_initial_carry, integrator, particles, config, t, step)
-    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), (shapes.row, shapes.nb_stats))
-    dtype = particles.x.dtype
-    return _Carry(
-        particles=particles, rates=rates, t=jnp.asarray(t, dtype),
-        step=jnp.asarray(step, jnp.int32), div_B=jnp.asarray(div_B, dtype),
-        overflow=jnp.zeros((), bool), nb_stats=zeros[1], row=zeros[0],
-        unconverged=jnp.zeros((), bool),
-    )
+    return _placeholder_carry(integrator, particles, config, t, step, rates=rates,
+                              div_B=div_B, pending=False)
 
 
 # a new cell grid after h outgrew the cells is sized for this factor times the search radius
@@ -823,10 +865,18 @@ def run(
                 carry = shard_particles(carry, devices, n=n)
             index = int(restart["index"])
         else:
+            t0_arr = jnp.asarray(0.0, dtype)
             for attempt in range(10):
-                carry = compiled("init", _initial_carry, integrator, particles,
-                                 _unchecked(config), jnp.asarray(0.0, dtype),
-                                 jnp.asarray(0, jnp.int32))
+                # the initial evaluation is the first slot of a chunk that ends at t = 0:
+                # the same compiled program as the steps (one compile, not two)
+                pending = _pending_carry(integrator, particles, config, t0_arr,
+                                         jnp.asarray(0, jnp.int32))
+                if devices is not None:
+                    from .sharding import shard_particles
+
+                    pending = shard_particles(pending, devices, n=n)
+                carry, _ = compiled("chunk", _chunk_fn, integrator, _unchecked(config),
+                                    pending, t0_arr, steps_per_chunk)
                 _check_converged(carry, 0.0)
                 if not bool(carry.overflow):
                     break

@@ -9,7 +9,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import jspmhd
+# The default run compiles some hundreds of programs and runs most of them for a few steps
+# on a few hundred particles: compiling is ~80% of its time. XLA's backend optimisation
+# level 0 compiles them ~20% faster (the checks are the same; the code is slower to run).
+# Set before JAX starts its backend; inherited by the notebook kernels and the subprocesses.
+# JSPMHD_TEST_XLA_OPT=default tests the optimised code instead.
+if (os.environ.get("JSPMHD_TEST_XLA_OPT", "0") != "default"
+        and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", "")):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_backend_optimization_level=0").strip()
+
+import jspmhd  # noqa: E402
 
 SHARED_REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference"
 DATA = Path(__file__).resolve().parent / "data"

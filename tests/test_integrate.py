@@ -153,3 +153,36 @@ def test_diffrax_agrees_with_leapfrog_at_second_order():
     # and its final state has a consistent cache and wrapped positions
     final = heun(jnp.asarray(T_WAVE / 16))
     assert float(jnp.min(final.x)) >= 0.0 and float(jnp.max(final.x)) < 1.0
+
+
+@pytest.mark.parametrize("integrator", [Leapfrog(), PredictorCorrector()],
+                         ids=["leapfrog", "predictor-corrector"])
+def test_first_slot_of_a_pending_loop_is_init_bitwise(integrator):
+    """The loops evaluate the initial rates in their first slot (one right-hand side in the
+    compiled program): that slot returns `init`'s state, rates and diagnostics bit for bit,
+    on a periodic box whose lower corner is not 0 (the drift's wrap keeps in-box positions
+    exactly), and leaves t and the step counter alone."""
+    from jspmhd.simulation import _initial_carry, _pending_carry, _take_step
+
+    box = jspmhd.Box([-0.5, -0.25], [0.5, 0.75], periodic=True)
+    rng = np.random.default_rng(3)
+    x = np.asarray(box.lower) + np.mod(jspmhd.lattice(box, 10) - np.asarray(box.lower)
+                                       + rng.normal(scale=0.01, size=(100, 2)), 1.0)
+    cfg = jspmhd.Config(box=box)
+    p, cfg = jspmhd.make_particles(cfg, x, 0.01, v=rng.normal(size=(100, 3)),
+                                   B=rng.normal(size=(100, 3)), P=1.0)
+    cfg = jspmhd.ensure_neighbours(p, cfg).replace(checks="off")
+    t0, s0 = jnp.asarray(0.25), jnp.asarray(7, jnp.int32)
+    ref = eqx.filter_jit(_initial_carry)(integrator, p, cfg, t0, s0)
+    pending = _pending_carry(integrator, p, cfg, t0, s0)
+    got = eqx.filter_jit(lambda c: _take_step(integrator, cfg, c, 0.01, c.t + 0.01))(pending)
+    assert bool(pending.pending) and not bool(got.pending)
+    assert float(got.t) == 0.25 and int(got.step) == 7
+    for name, a, b in ((n, getattr(got.particles, n), getattr(ref.particles, n))
+                       for n in ("x", "v", "Brho", "energy", "h", "rho", "pressure")):
+        assert np.array_equal(np.asarray(a), np.asarray(b)), name
+    for a, b in zip(jax.tree.leaves((got.rates, got.row)), jax.tree.leaves((ref.rates,
+                                                                            ref.row))):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    # a wrap of in-box positions is the identity (mod would move them by an ulp here)
+    assert np.array_equal(np.asarray(box.wrap(p.x)), np.asarray(p.x))
