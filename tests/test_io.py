@@ -140,6 +140,24 @@ def test_overflow_reallocates_and_matches(state, reference):
     np.testing.assert_array_equal(diag2["step"], diag["step"])
 
 
+def test_overflow_in_the_initial_evaluation_reallocates_and_matches(state, reference):
+    """Buffers too small for the initial state: the first slot of the first chunk (the
+    initial evaluation) overflows, the driver grows them and the run equals the reference."""
+    p, cfg = state
+    _, final, diag = reference
+    count = int(nb.build(cfg.neighbours, p.x, p.h, cfg.box).max_count)
+    small = dataclasses.replace(cfg.neighbours, max_neighbours=count - 2, tail_rows=0)
+    messages = []
+    out, diag2 = run(p, cfg.replace(neighbours=small), T_END, output_every=EVERY,
+                     log=messages.append, progress=False, steps_per_chunk=4)
+    assert any("overflowed in the initial evaluation" in m for m in messages), messages
+    for name in ("x", "v", "Brho", "energy", "rho", "h", "alpha"):
+        np.testing.assert_allclose(np.asarray(getattr(out, name)),
+                                   np.asarray(getattr(final, name)), rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(diag2["step"], diag["step"])
+    assert diag2["time"][0] == 0.0 and diag2["step"][0] == 0
+
+
 def test_read_rejects_bad_files(tmp_path):
     with pytest.raises(FileNotFoundError):
         io.read(tmp_path / "missing.h5")
