@@ -596,6 +596,16 @@ def _chunk_fn(integrator, config, carry, t1, length):
                              stop_on_overflow=True)
 
 
+def _on_devices(carry: _Carry, devices, n: int) -> _Carry:
+    """``carry`` sharded over ``devices`` (`jspmhd.sharding.shard_particles`), or as it is
+    for ``devices=None``."""
+    if devices is None:
+        return carry
+    from .sharding import shard_particles
+
+    return shard_particles(carry, devices, n=n)
+
+
 def _restart_carry(integrator, particles, config, rates, t, step, div_B) -> _Carry:
     """A loop state from stored values (the diagnostics row is a placeholder)."""
     return _placeholder_carry(integrator, particles, config, t, step, rates=rates,
@@ -856,25 +866,18 @@ def run(
             writer = _io.Writer(out, config=config, problem=problem, attrs=attrs,
                                 append=bool(restart))
         if restart:
-            carry = _restart_carry(integrator, particles, config, restart["rates"],
-                                   jnp.asarray(t_start, dtype), restart["step"],
-                                   restart["div_B"])
-            if devices is not None:
-                from .sharding import shard_particles
-
-                carry = shard_particles(carry, devices, n=n)
+            carry = _on_devices(_restart_carry(integrator, particles, config,
+                                               restart["rates"], jnp.asarray(t_start, dtype),
+                                               restart["step"], restart["div_B"]), devices, n)
             index = int(restart["index"])
         else:
             t0_arr = jnp.asarray(0.0, dtype)
+            # the initial evaluation is the first slot of a chunk that ends at t = 0: the
+            # same compiled program as the steps (one compile, not two); the pending state's
+            # shapes do not depend on the neighbour capacity, so every attempt starts from it
+            pending = _on_devices(_pending_carry(integrator, particles, config, t0_arr,
+                                                 jnp.asarray(0, jnp.int32)), devices, n)
             for attempt in range(10):
-                # the initial evaluation is the first slot of a chunk that ends at t = 0:
-                # the same compiled program as the steps (one compile, not two)
-                pending = _pending_carry(integrator, particles, config, t0_arr,
-                                         jnp.asarray(0, jnp.int32))
-                if devices is not None:
-                    from .sharding import shard_particles
-
-                    pending = shard_particles(pending, devices, n=n)
                 carry, _ = compiled("chunk", _chunk_fn, integrator, _unchecked(config),
                                     pending, t0_arr, steps_per_chunk)
                 _check_converged(carry, 0.0)
