@@ -10,16 +10,22 @@ import os
 
 import jax
 
-# XLA:CPU's YNNPACK fusions turn the neighbour sums of the force loop into one slow library
-# call (measured 2x slower for the whole right-hand side); switch them off unless the user
-# set the flag, or asked us not to (JSPMHD_XLA_FLAGS=keep). Only effective before JAX has
-# created its CPU backend.
-if "ynn_fusion" not in os.environ.get("XLA_FLAGS", "") and os.environ.get(
-    "JSPMHD_XLA_FLAGS", ""
-) != "keep":
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_cpu_experimental_ynn_fusion_type="
-    ).strip()
+# XLA:CPU defaults, added to XLA_FLAGS unless the user set the flag, or asked us not to
+# (JSPMHD_XLA_FLAGS=keep); only effective before JAX has created its CPU backend:
+# - YNNPACK fusions off: they turn the neighbour sums of the force loop into one slow
+#   library call (measured 2x slower for the whole right-hand side);
+# - the classic loop emitters instead of the MLIR fusion emitters: they compile the
+#   right-hand side ~25% faster and the code is no slower (Orszag-Tang 128^2 from the CLI,
+#   cold cache, two pairs: compile 29.4 -> 21.8 s, whole run 87 -> 70 s; two test files
+#   at the tests' optimisation level 0: 132 -> 70 s).
+_XLA_CPU_DEFAULTS = {
+    "ynn_fusion": "--xla_cpu_experimental_ynn_fusion_type=",
+    "use_fusion_emitters": "--xla_cpu_use_fusion_emitters=false",
+}
+if os.environ.get("JSPMHD_XLA_FLAGS", "") != "keep":
+    for _key, _flag in _XLA_CPU_DEFAULTS.items():
+        if _key not in os.environ.get("XLA_FLAGS", ""):
+            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()
 
 
 def _accelerator_plugin_installed() -> bool:

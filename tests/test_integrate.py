@@ -157,11 +157,14 @@ def test_diffrax_agrees_with_leapfrog_at_second_order():
 
 @pytest.mark.parametrize("integrator", [Leapfrog(), PredictorCorrector()],
                          ids=["leapfrog", "predictor-corrector"])
-def test_first_slot_of_a_pending_loop_is_init_bitwise(integrator):
+def test_first_slot_of_a_pending_loop_is_init(integrator):
     """The loops evaluate the initial rates in their first slot (one right-hand side in the
-    compiled program): that slot returns `init`'s state, rates and diagnostics bit for bit,
-    on a periodic box whose lower corner is not 0 (the drift's wrap keeps in-box positions
-    exactly), and leaves t and the step counter alone."""
+    compiled program): that slot is a step of dt = 0 that leaves x, v, B/rho and the energy
+    bit for bit (on a periodic box whose lower corner is not 0: the drift's wrap keeps in-box
+    positions exactly), so it evaluates at the state itself and returns `init`'s h, rho,
+    rates and diagnostics row (to round-off: the slot and `init` are different compiled
+    programs, which XLA may fuse and round differently; an evaluation elsewhere or a missing
+    one differs at O(1)), and it leaves t and the step counter alone."""
     from jspmhd.simulation import _initial_carry, _pending_carry, _take_step
 
     box = jspmhd.Box([-0.5, -0.25], [0.5, 0.75], periodic=True)
@@ -169,8 +172,10 @@ def test_first_slot_of_a_pending_loop_is_init_bitwise(integrator):
     x = np.asarray(box.lower) + np.mod(jspmhd.lattice(box, 10) - np.asarray(box.lower)
                                        + rng.normal(scale=0.01, size=(100, 2)), 1.0)
     cfg = jspmhd.Config(box=box)
+    # a non-uniform pressure: at P_a = P_b the conductivity's signal speed sqrt(|P_a -
+    # P_b| / rho) turns the last bit of P into 1e-8 (sqrt of an ulp)
     p, cfg = jspmhd.make_particles(cfg, x, 0.01, v=rng.normal(size=(100, 3)),
-                                   B=rng.normal(size=(100, 3)), P=1.0)
+                                   B=rng.normal(size=(100, 3)), P=1.0 + 0.5 * rng.random(100))
     cfg = jspmhd.ensure_neighbours(p, cfg).replace(checks="off")
     t0, s0 = jnp.asarray(0.25), jnp.asarray(7, jnp.int32)
     ref = eqx.filter_jit(_initial_carry)(integrator, p, cfg, t0, s0)
@@ -178,11 +183,20 @@ def test_first_slot_of_a_pending_loop_is_init_bitwise(integrator):
     got = eqx.filter_jit(lambda c: _take_step(integrator, cfg, c, 0.01, c.t + 0.01))(pending)
     assert bool(pending.pending) and not bool(got.pending)
     assert float(got.t) == 0.25 and int(got.step) == 7
-    for name, a, b in ((n, getattr(got.particles, n), getattr(ref.particles, n))
-                       for n in ("x", "v", "Brho", "energy", "h", "rho", "pressure")):
-        assert np.array_equal(np.asarray(a), np.asarray(b)), name
-    for a, b in zip(jax.tree.leaves((got.rates, got.row)), jax.tree.leaves((ref.rates,
-                                                                            ref.row))):
-        assert np.array_equal(np.asarray(a), np.asarray(b))
+    for name in ("x", "v", "Brho", "energy"):  # the state itself: a step of dt = 0
+        a, b, c = (np.asarray(getattr(q, name)) for q in (got.particles, ref.particles, p))
+        assert np.array_equal(a, b) and np.array_equal(a, c), name
+    for a, b in zip(jax.tree.leaves(([getattr(got.particles, n) for n in ("h", "rho",
+                                                                            "pressure")],
+                                     got.rates, got.row)),
+                    jax.tree.leaves(([getattr(ref.particles, n) for n in ("h", "rho",
+                                                                            "pressure")],
+                                     ref.rates, ref.row))):
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.shape == b.shape and a.dtype == b.dtype
+        if np.issubdtype(b.dtype, np.floating):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * max(np.max(np.abs(b)), 1e-300))
+        else:
+            assert np.array_equal(a, b)
     # a wrap of in-box positions is the identity (mod would move them by an ulp here)
     assert np.array_equal(np.asarray(box.wrap(p.x)), np.asarray(p.x))

@@ -56,8 +56,11 @@ def test_borve_term_is_B_times_symmetric_divergence(ndim):
     work = np.sum(np.asarray(p.m) * np.sum(np.asarray(p.v) * expected, -1))
     de = float(jnp.sum(p.m * (d1.denergydt - d0.denergydt)))
     np.testing.assert_allclose(de, work, rtol=1e-10)
+    # (the two are different compiled programs, which XLA may fuse and round differently: a
+    # leak of the term would be of its size, >= 1e-3 of dv/dt, not of round-off)
     for name in ("dudt", "dBrhodt", "drhodt"):
-        np.testing.assert_array_equal(getattr(d1, name), getattr(d0, name))
+        a, b = np.asarray(getattr(d1, name)), np.asarray(getattr(d0, name))
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-13 * np.max(np.abs(b)))
 
 
 def test_borve_term_vanishes_for_divergence_free_lattice_fields():
