@@ -131,14 +131,21 @@ def with_cache(particles: Particles, deriv: Derivatives, config: Config) -> Part
     return dataclasses.replace(particles, h=deriv.h, rho=rho, pressure=pressure)
 
 
+# inline=True: the jaxpr is traced once per (shapes, static config) and then inlined into
+# every caller's trace, so the program is the one without a jit boundary (a nested jit kept
+# XLA from fusing the rates into the integrator and the diagnostics: +5 ms per Orszag-Tang
+# 128^2 step), while a second trace of the same evaluation (the loop state's shapes, then
+# the loop; a re-allocation's chunk) reuses the first one's jaxpr
+_inlined_derivatives = jax.jit(_derivatives, inline=True)
+
+
 def evaluate(particles: Particles, config: Config) -> Derivatives:
     """One right-hand-side evaluation (the jit-able core of `jspmhd.equations.derivatives`; no host
     checks, ``config.neighbours`` must be set).
 
-    Inlined into the caller's trace, not a nested jit: a jit boundary here would keep XLA from
-    fusing the rates into the integrator and the diagnostics (measured +5 ms per Orszag-Tang
-    128^2 step, for 0.3 s of tracing saved once)."""
-    return _derivatives(particles, config)
+    Inlined into the caller's trace (`jax.jit` with ``inline=True``: the same program as
+    without it, traced once per shapes and static settings)."""
+    return _inlined_derivatives(particles, config)
 
 
 class AbstractIntegrator(eqx.Module):

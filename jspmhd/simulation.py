@@ -875,8 +875,11 @@ def run(
             # the initial evaluation is the first slot of a chunk that ends at t = 0: the
             # same compiled program as the steps (one compile, not two); the pending state's
             # shapes do not depend on the neighbour capacity, so every attempt starts from it
-            pending = _on_devices(_pending_carry(integrator, particles, config, t0_arr,
-                                                 jnp.asarray(0, jnp.int32)), devices, n)
+            # (traced with the chunks' config, so that the chunk reuses its trace of the
+            # evaluation)
+            pending = _on_devices(_pending_carry(integrator, particles, _unchecked(config),
+                                                 t0_arr, jnp.asarray(0, jnp.int32)),
+                                  devices, n)
             for attempt in range(10):
                 carry, _ = compiled("chunk", _chunk_fn, integrator, _unchecked(config),
                                     pending, t0_arr, steps_per_chunk)
