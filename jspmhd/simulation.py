@@ -865,6 +865,7 @@ def run(
                          [float(t) for t in np.ravel(output_times)])
             writer = _io.Writer(out, config=config, problem=problem, attrs=attrs,
                                 append=bool(restart))
+        chunk_config = _unchecked(config)  # (built once: a Config is checked when built)
         if restart:
             carry = _on_devices(_restart_carry(integrator, particles, config,
                                                restart["rates"], jnp.asarray(t_start, dtype),
@@ -877,17 +878,18 @@ def run(
             # shapes do not depend on the neighbour capacity, so every attempt starts from it
             # (traced with the chunks' config, so that the chunk reuses its trace of the
             # evaluation)
-            pending = _on_devices(_pending_carry(integrator, particles, _unchecked(config),
+            pending = _on_devices(_pending_carry(integrator, particles, chunk_config,
                                                  t0_arr, jnp.asarray(0, jnp.int32)),
                                   devices, n)
             for attempt in range(10):
-                carry, _ = compiled("chunk", _chunk_fn, integrator, _unchecked(config),
+                carry, _ = compiled("chunk", _chunk_fn, integrator, chunk_config,
                                     pending, t0_arr, steps_per_chunk)
                 _check_converged(carry, 0.0)
                 if not bool(carry.overflow):
                     break
                 config, cap = _grown_config(config, carry, particles,
                                             capacity_multiplier * 1.5**attempt)
+                chunk_config = _unchecked(config)
                 say(f"neighbours: list overflowed in the initial evaluation; re-allocated "
                     f"({_describe(cap)})")
             else:
@@ -907,7 +909,7 @@ def run(
             while float(carry.t) < float(t1_arr):
                 start = carry
                 new, (rows, valid) = compiled("chunk", _chunk_fn, integrator,
-                                              _unchecked(config), start, t1_arr,
+                                              chunk_config, start, t1_arr,
                                               steps_per_chunk)
                 _check_converged(new, float(start.t))
                 progressed = int(new.step) > int(start.step)
@@ -934,6 +936,7 @@ def run(
                     config, cap = _grown_config(config, new, start.particles,
                                                 capacity_multiplier * 1.5**failures,
                                                 float(start.t))
+                    chunk_config = _unchecked(config)
                     say(f"neighbours: list overflowed in step {int(new.step) + 1} (t = "
                         f"{float(new.t):.6g}); re-allocated ({_describe(cap)}) and going on")
                 elif not progressed:
