@@ -873,10 +873,19 @@ def _wrap_and_bin(cells_per_axis, x, box):
     return xw, _bin(cells_per_axis, xw, box)
 
 
+# above this many candidate pairs (particles times their stencil's occupancy) the neighbour
+# counts of the sizing come from a compiled `build` (one compile per grid and occupancy,
+# cached on disk) instead of numpy: numpy took 8 s per count for the 3D blast wave's 48^3
+# particles (3e8 candidates), the compiled build ~1 s
+_COMPILED_COUNT_PAIRS = 2**25
+
+
 def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True):
-    """Exact (max cell occupancy, max stencil occupancy, max neighbour count) on a grid,
-    computed on the host with numpy (same binning and pair arithmetic as `build`), one
-    stencil offset at a time so that memory stays O(N * cell occupancy)."""
+    """Exact (max cell occupancy, max stencil occupancy, neighbour counts (N,)) on a grid
+    (same binning and pair arithmetic as `build`): on the host with numpy, one stencil offset
+    at a time so that memory stays O(N * cell occupancy), or for many candidate pairs
+    (``_COMPILED_COUNT_PAIRS``) with `build` itself (its ``count``, exact at any row width
+    when no cell or stencil overflows)."""
     xw, cells = _wrap_and_bin(tuple(cells_per_axis), jnp.asarray(positions), box)
     xw, cells = np.asarray(xw), np.asarray(cells)
     r2_own = (factor * np.asarray(h, dtype=xw.dtype)) ** 2
@@ -884,6 +893,15 @@ def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True):
     n_cells = int(np.prod(cells_per_axis))
     counts = np.append(np.bincount(cells, minlength=n_cells), 0)  # + the empty cell
     nbr = _stencil(cells_per_axis, box.periodic)[:n_cells]
+    occupancy = max(int(counts.max()), 1)
+    stencil_occupancy = max(int(counts[nbr].sum(axis=1).max()), 1)
+    if pairs and int(np.dot(counts[:n_cells], counts[nbr].sum(axis=1))) > _COMPILED_COUNT_PAIRS:
+        # support * (1 + skin) = factor: the same radii as the list being sized
+        probe = NeighbourCapacity(1, occupancy, cells_per_axis, factor, 0.0,
+                                  stencil_capacity=stencil_occupancy)
+        x = jnp.asarray(positions)
+        listed = build(probe, x, jnp.asarray(h, dtype=x.dtype), box)
+        return occupancy, stencil_occupancy, np.asarray(listed.count).astype(np.int64)
     order = np.argsort(cells, kind="stable")
     start = np.concatenate([[0], np.cumsum(counts)[:-1]])
     size = np.asarray(box.size, dtype=xw.dtype)
@@ -904,8 +922,7 @@ def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True):
             r2 = r2 + diff * diff
         hit = (r2 < np.maximum(r2_own[a], r2_own[b])) & (a != b)
         neighbours += np.bincount(a[hit], minlength=n)
-    return (max(int(counts.max()), 1), max(int(counts[nbr].sum(axis=1).max()), 1),
-            neighbours)
+    return occupancy, stencil_occupancy, neighbours
 
 
 def _round_up(value: int, multiple: int) -> int:

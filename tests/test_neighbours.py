@@ -155,6 +155,25 @@ def test_matches_brute_force(ndim, periodic, dist, n):
         never_silently_wrong(nl2, x2, h2, box)
 
 
+@pytest.mark.parametrize("ndim,periodic,dist,n", [CASES[5], CASES[6], CASES[7]])
+def test_compiled_sizing_counts_equal_the_numpy_ones(ndim, periodic, dist, n, monkeypatch):
+    """Above `_COMPILED_COUNT_PAIRS` candidate pairs the sizing counts neighbours with the
+    compiled build: the same occupancies and per-particle counts as numpy's exact count, and
+    brute force's, so the capacity sized from them is the same."""
+    x, h, box = make_case(ndim, periodic, dist, n, seed=ndim * 10 + len(dist))
+    cells = nb.size(x, h, box, support=SUPPORT).cells_per_axis
+    factor = SUPPORT * (1 + nb.DEFAULT_SKIN)
+    numpy_counts = nb._host_counts(cells, x, h, box, factor)
+    numpy_cap = nb.size(x, h, box, support=SUPPORT)
+    monkeypatch.setattr(nb, "_COMPILED_COUNT_PAIRS", 0)
+    compiled_counts = nb._host_counts(cells, x, h, box, factor)
+    assert compiled_counts[:2] == numpy_counts[:2]
+    np.testing.assert_array_equal(compiled_counts[2], numpy_counts[2])
+    brute = nb.brute_force(x, h, box, support=SUPPORT)
+    np.testing.assert_array_equal(compiled_counts[2], np.asarray(brute.count))
+    assert nb.size(x, h, box, support=SUPPORT) == numpy_cap
+
+
 # --------------------------------------------------------------------------------------
 # overflow
 
