@@ -613,8 +613,11 @@ def _restart_carry(integrator, particles, config, rates, t, step, div_B) -> _Car
 
 
 # a new cell grid after h outgrew the cells is sized for this factor times the search radius
-# seen, so that h may grow that much again before the next regrid (and recompile)
-_REGRID_MARGIN = 1.5
+# seen, so that h may grow that much again before the next regrid (and recompile). 1.8
+# rather than 1.5: Orszag-Tang 128^2 then regrids once (41^2 -> 22^2 cells) instead of twice
+# (-> 27^2 -> 17^2), one compile fewer (compile 21-24 -> 17-18 s, whole run -10%, two
+# interleaved pairs); the blast wave re-allocates three times either way
+_REGRID_MARGIN = 1.8
 # the widest neighbour skin the host grows to (h may then grow by 1 + skin per step)
 _MAX_SKIN = 0.5
 
