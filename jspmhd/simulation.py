@@ -870,7 +870,9 @@ def run(
                                 append=bool(restart))
         chunk_config = _unchecked(config)  # (built once: a Config is checked when built)
         if restart:
-            carry = _on_devices(_restart_carry(integrator, particles, config,
+            # (shapes traced with the chunks' config, whose trace of the evaluation the
+            # chunk then reuses)
+            carry = _on_devices(_restart_carry(integrator, particles, chunk_config,
                                                restart["rates"], jnp.asarray(t_start, dtype),
                                                restart["step"], restart["div_B"]), devices, n)
             index = int(restart["index"])
