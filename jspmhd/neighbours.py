@@ -893,12 +893,14 @@ def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True):
     n_cells = int(np.prod(cells_per_axis))
     counts = np.append(np.bincount(cells, minlength=n_cells), 0)  # + the empty cell
     nbr = _stencil(cells_per_axis, box.periodic)[:n_cells]
+    stencil_sums = counts[nbr].sum(axis=1)  # candidates per cell
     occupancy = max(int(counts.max()), 1)
-    stencil_occupancy = max(int(counts[nbr].sum(axis=1).max()), 1)
-    if pairs and int(np.dot(counts[:n_cells], counts[nbr].sum(axis=1))) > _COMPILED_COUNT_PAIRS:
-        # support * (1 + skin) = factor: the same radii as the list being sized
-        probe = NeighbourCapacity(1, occupancy, cells_per_axis, factor, 0.0,
-                                  stencil_capacity=stencil_occupancy)
+    stencil_occupancy = max(int(stencil_sums.max()), 1)
+    if pairs and int(np.dot(counts[:n_cells], stencil_sums)) > _COMPILED_COUNT_PAIRS:
+        # support * (1 + skin) = factor: the same radii as the list being sized; capacities
+        # rounded up (the counts stay exact) so that similar states share the compiled probe
+        probe = NeighbourCapacity(1, _round_up(occupancy, 8), cells_per_axis, factor, 0.0,
+                                  stencil_capacity=_round_up(stencil_occupancy, 8))
         x = jnp.asarray(positions)
         listed = build(probe, x, jnp.asarray(h, dtype=x.dtype), box)
         return occupancy, stencil_occupancy, np.asarray(listed.count).astype(np.int64)
