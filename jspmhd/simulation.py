@@ -618,15 +618,35 @@ def _restart_carry(integrator, particles, config, rates, t, step, div_B) -> _Car
 # (-> 27^2 -> 17^2), one compile fewer (compile 21-24 -> 17-18 s, whole run -10%, two
 # interleaved pairs); the blast wave re-allocates three times either way
 _REGRID_MARGIN = 1.8
+# a re-allocation in a run that knows its end time extrapolates the largest search radius
+# linearly in time, from the last allocation to now, up to t_end; where that outgrows the
+# cells, the grid is sized for it now (at most this factor times the radius seen), so that
+# the run does not re-allocate (and recompile) each time h outgrows the margin
+_MAX_REGRID_MARGIN = 3.0
 # the widest neighbour skin the host grows to (h may then grow by 1 + skin per step)
 _MAX_SKIN = 0.5
 
 
+def _predicted_margin(history, seen_radius: float, t_now: float) -> float:
+    """The cell width over the search radius seen (>= 1; 1 where there is no growth) that
+    the radius extrapolated linearly to the end of the run needs, capped at
+    ``_MAX_REGRID_MARGIN``. ``history``: (t0, radius at t0, t_end), or None."""
+    if history is None:
+        return 1.0
+    t0, r0, t_end = (float(g) for g in history)
+    if not (t_now > t0 and t_end > t_now and seen_radius > r0 > 0):
+        return 1.0
+    predicted = seen_radius + (seen_radius - r0) * (t_end - t_now) / (t_now - t0)
+    return min(predicted / seen_radius, _MAX_REGRID_MARGIN)
+
+
 def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier: float,
-                  start_t: float = 0.0):
+                  start_t: float = 0.0, history=None):
     """A config with bigger neighbour buffers, sized for the state of ``carry`` (or
     ``fallback`` if that is not finite) and for the list statistics seen while it overflowed
-    (never smaller than before). Returns (config, new capacity)."""
+    (never smaller than before). With ``history`` = (t0, largest search radius at t0, t_end)
+    the cells are also sized for the radius extrapolated to t_end (`_predicted_margin`).
+    Returns (config, new capacity)."""
     cap = config.neighbours
     box = config.box
     p = carry.particles
@@ -665,11 +685,13 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
                            capacity_multiplier=multiplier,
                            min_cell_width=seen_radius * _REGRID_MARGIN).capacity
         return _with_capacity(config, new), new
-    if any(c > 1 and seen_radius * (1 + 1e-6) >= w for c, w in zip(searched, widths)):
-        # h outgrew the cells: a coarser grid, sized afresh
+    predicted = _predicted_margin(history, seen_radius, float(carry.t))
+    if any(c > 1 and seen_radius * max(predicted, 1 + 1e-6) >= w
+           for c, w in zip(searched, widths)):
+        # h outgrew the cells, or will before t_end: a coarser grid, sized afresh
         new = _nb.allocate(x, h, box, support=cap.support, skin=cap.skin,
                            capacity_multiplier=multiplier,
-                           min_cell_width=seen_radius * _REGRID_MARGIN).capacity
+                           min_cell_width=seen_radius * max(_REGRID_MARGIN, predicted)).capacity
     else:
         new = _nb.reallocate(_nb.build(cap, x, h, box), x, h, box,
                              capacity_multiplier=multiplier).capacity
@@ -907,6 +929,8 @@ def run(
                 callback(0, carry.particles, 0.0)
 
         bar.update(float(carry.t), int(carry.step))
+        # (time, largest search radius) at the last allocation: how fast h grows
+        allocated = (float(carry.t), float(carry.nb_stats["max_radius"]))
         for t1 in times:
             t1_arr = jnp.asarray(t1, dtype)
             new_rows = []
@@ -940,7 +964,8 @@ def run(
                             "(is a periodic box shorter than twice the kernel support?)")
                     config, cap = _grown_config(config, new, start.particles,
                                                 capacity_multiplier * 1.5**failures,
-                                                float(start.t))
+                                                float(start.t), history=(*allocated, t_end))
+                    allocated = (float(new.t), float(new.nb_stats["max_radius"]))
                     chunk_config = _unchecked(config)
                     say(f"neighbours: list overflowed in step {int(new.step) + 1} (t = "
                         f"{float(new.t):.6g}); re-allocated ({_describe(cap)}) and going on")
