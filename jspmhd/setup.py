@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from . import _aot
 from . import neighbours as _nb
 from ._config import Config
 from ._state import Box, Particles
@@ -29,13 +29,29 @@ def lattice(box: Box, n_per_axis, *, offset: float = 0.5) -> np.ndarray:
 
 
 _SETUP_SKIN = 0.5
+# a setup's density pass runs once or twice: where its distance tests are few, it is
+# compiled without LLVM's optimisations: it compiles 2.7x faster (Orszag-Tang 128^2: 0.94 ->
+# 0.35 s) and runs 2.2x slower (45 -> 100 ms), ~0.5 s less per problem setup; a large pass
+# (blast-wave-3d: 110592 particles) is compiled as usual (unoptimised it ran 9 s longer)
+_SETUP_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
+_UNOPTIMISED_TESTS = 2**24
 
 
-@eqx.filter_jit
-def _density_pass(capacity, x, m, h, config: Config):
+def _density_pass_fn(capacity, x, m, h, config: Config):
     nl = _nb.build(capacity, x, h, config.box)
     _, _, dens = density_on_list(x, m, nl.dense(), h, config, skin=capacity.skin)
     return dens, nl.overflow, unconverged(config, dens.info, nl.overflow)
+
+
+def _density_pass(capacity, x, m, h, config: Config):
+    """Neighbour list and h solve for ``capacity`` (compiled once per capacity and shapes;
+    with ``_SETUP_COMPILER_OPTIONS`` up to ``_UNOPTIMISED_TESTS`` distance tests). Returns
+    (DensityResult, overflow, unconverged)."""
+    args = (capacity, x, m, h, config)
+    small = x.shape[0] * capacity.candidates() <= _UNOPTIMISED_TESTS
+    fn, _ = _aot.compiled("setup-density", _density_pass_fn, args,
+                          _SETUP_COMPILER_OPTIONS if small else None)
+    return fn(*args)
 
 
 def solve_density(x, m, h, config: Config):

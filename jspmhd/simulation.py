@@ -65,6 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from . import _aot
 from . import neighbours as _nb
 from ._checks import OVERFLOW, checked, is_concrete
 from ._config import Config
@@ -551,30 +552,17 @@ class _Progress:
             self.bar = None
 
 
-_COMPILED: dict = {}
-
-
 class _Compiled:
-    """AOT-compiled chunk functions, cached per (function, static arguments, shapes) for
-    the whole session; ``compile_time`` sums the compilations done through this instance."""
+    """AOT-compiled chunk functions (`jspmhd._aot.compiled`: cached per function, static
+    arguments and shapes for the whole session); ``compile_time`` sums the compilations
+    done through this instance."""
 
     def __init__(self):
-        self.cache = _COMPILED
         self.compile_time = 0.0
 
     def __call__(self, name, fn, *args):
-        dynamic, static = eqx.partition(args, eqx.is_array)
-        leaves, treedef = jax.tree.flatten(dynamic)
-        static_leaves, static_def = jax.tree.flatten(static)
-        key = (name, treedef, static_def, tuple(static_leaves),
-               tuple((a.shape, a.dtype, getattr(a, "weak_type", False),
-                      getattr(a, "sharding", None)) for a in leaves))
-        compiled = self.cache.get(key)
-        if compiled is None:
-            start = _time.perf_counter()
-            compiled = eqx.filter_jit(fn).lower(*args).compile()
-            self.compile_time += _time.perf_counter() - start
-            self.cache[key] = compiled
+        compiled, seconds = _aot.compiled(name, fn, args)
+        self.compile_time += seconds
         return compiled(*args)
 
 
