@@ -608,24 +608,25 @@ def _restart_carry(integrator, particles, config, rates, t, step, div_B) -> _Car
 _REGRID_MARGIN = 1.8
 # a re-allocation in a run that knows its end time extrapolates the largest search radius
 # linearly in time, from the last allocation to now, up to t_end; where that outgrows the
-# cells, the grid is sized for it now (at most this factor times the radius seen), so that
-# the run does not re-allocate (and recompile) each time h outgrows the margin
-_MAX_REGRID_MARGIN = 3.0
+# cells, the grid is regridded now (with the same margin), so that the run does not
+# re-allocate (and recompile) again when h reaches the cells. The margin itself stays: a
+# wider grid for a linear extrapolation (which overshoots a decelerating growth: the blast
+# wave's 5x at its first regrid) made every later step slower (blast: +2.5 s in 9 s)
 # the widest neighbour skin the host grows to (h may then grow by 1 + skin per step)
 _MAX_SKIN = 0.5
 
 
 def _predicted_margin(history, seen_radius: float, t_now: float) -> float:
-    """The cell width over the search radius seen (>= 1; 1 where there is no growth) that
-    the radius extrapolated linearly to the end of the run needs, capped at
-    ``_MAX_REGRID_MARGIN``. ``history``: (t0, radius at t0, t_end), or None."""
+    """The search radius extrapolated linearly to the end of the run over the radius seen
+    (>= 1; 1 where there is no growth), capped at ``_REGRID_MARGIN``. ``history``: (t0,
+    radius at t0, t_end), or None."""
     if history is None:
         return 1.0
     t0, r0, t_end = (float(g) for g in history)
     if not (t_now > t0 and t_end > t_now and seen_radius > r0 > 0):
         return 1.0
     predicted = seen_radius + (seen_radius - r0) * (t_end - t_now) / (t_now - t0)
-    return min(predicted / seen_radius, _MAX_REGRID_MARGIN)
+    return min(predicted / seen_radius, _REGRID_MARGIN)
 
 
 def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier: float,
@@ -633,7 +634,8 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
     """A config with bigger neighbour buffers, sized for the state of ``carry`` (or
     ``fallback`` if that is not finite) and for the list statistics seen while it overflowed
     (never smaller than before). With ``history`` = (t0, largest search radius at t0, t_end)
-    the cells are also sized for the radius extrapolated to t_end (`_predicted_margin`).
+    it also regrids where the radius extrapolated to t_end (`_predicted_margin`) outgrows
+    the cells.
     Returns (config, new capacity)."""
     cap = config.neighbours
     box = config.box
@@ -679,7 +681,7 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
         # h outgrew the cells, or will before t_end: a coarser grid, sized afresh
         new = _nb.allocate(x, h, box, support=cap.support, skin=cap.skin,
                            capacity_multiplier=multiplier,
-                           min_cell_width=seen_radius * max(_REGRID_MARGIN, predicted)).capacity
+                           min_cell_width=seen_radius * _REGRID_MARGIN).capacity
     else:
         new = _nb.reallocate(_nb.build(cap, x, h, box), x, h, box,
                              capacity_multiplier=multiplier).capacity

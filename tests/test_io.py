@@ -159,31 +159,33 @@ def test_overflow_in_the_initial_evaluation_reallocates_and_matches(state, refer
 
 
 def test_predicted_margin_extrapolates_the_search_radius_to_t_end():
-    from jspmhd.simulation import _MAX_REGRID_MARGIN, _predicted_margin
+    from jspmhd.simulation import _REGRID_MARGIN, _predicted_margin
 
-    # radius 1 at t = 0, 1.5 at t = 1: linear growth reaches 2.5 at t_end = 3
-    assert _predicted_margin((0.0, 1.0, 3.0), 1.5, 1.0) == pytest.approx(2.5 / 1.5)
-    # capped; no growth, no history, a shrinking radius or no time left: no margin
-    assert _predicted_margin((0.0, 1.0, 100.0), 1.5, 1.0) == _MAX_REGRID_MARGIN
+    # radius 1 at t = 0, 1.2 at t = 1: linear growth reaches 1.5 at t_end = 2.5
+    assert _predicted_margin((0.0, 1.0, 2.5), 1.2, 1.0) == pytest.approx(1.5 / 1.2)
+    # capped at the regrid margin; no growth, no history, a shrinking radius or no time
+    # left: 1
+    assert _predicted_margin((0.0, 1.0, 100.0), 1.5, 1.0) == _REGRID_MARGIN
     assert _predicted_margin((0.0, 1.0, 3.0), 1.0, 1.0) == 1.0
     assert _predicted_margin(None, 1.5, 1.0) == 1.0
     assert _predicted_margin((0.0, 1.0, 3.0), 0.8, 1.0) == 1.0
     assert _predicted_margin((0.0, 1.0, 1.0), 1.5, 1.0) == 1.0
 
 
-def test_reallocation_sizes_the_cells_for_the_radius_extrapolated_to_t_end(state):
+def test_reallocation_regrids_where_the_radius_extrapolated_to_t_end_outgrows_the_cells(state):
     """An overflow of a cell (h still inside the cells) re-allocates on the same grid when h
-    does not grow, and on a grid whose cells hold the radius extrapolated to t_end when h
-    has been growing since the last allocation (one recompile instead of one per regrid)."""
+    does not grow (or too slowly to outgrow the cells by t_end), and regrids now, with the
+    regrid margin, when h growing as since the last allocation would outgrow them before
+    t_end (one recompile instead of two)."""
     import types
 
-    from jspmhd.simulation import _grown_config
+    from jspmhd.simulation import _REGRID_MARGIN, _grown_config
 
     p, cfg = state
     cap = nb.allocate(p.x, p.h, cfg.box, support=cfg.kernel.support, cell_margin=1.0).capacity
     radius = cap.radius_factor * float(np.max(p.h))
     width = 1.0 / cap.cells_per_axis[0]
-    assert radius < width < 1.5 * radius
+    assert 1.02 * radius < width < 1.5 * radius
     stats = {k: jax.numpy.asarray(0.0) for k in (
         "max_count", "max_candidates", "max_tail_rows", "max_wide_rows",
         "max_wide_candidates", "max_coarse_candidates", "max_h_growth")}
@@ -191,15 +193,16 @@ def test_reallocation_sizes_the_cells_for_the_radius_extrapolated_to_t_end(state
                  max_occupancy=jax.numpy.asarray(cap.cell_capacity + 1.0))
     carry = types.SimpleNamespace(particles=p, nb_stats=stats, t=jax.numpy.asarray(0.1))
     config = cfg.replace(neighbours=cap)
-    _, same = _grown_config(config, carry, p, 1.5)
-    assert same.cells_per_axis == cap.cells_per_axis and same.cell_capacity > cap.cell_capacity
-    # the radius grew by 0.1 of itself from t = 0 to 0.1: twice the radius seen by t_end = 1.1
-    _, grown = _grown_config(config, carry, p, 1.5, history=(0.0, 0.9 * radius, 1.1))
-    assert 2.0 * radius > width
-    assert grown.cells_per_axis[0] == int(1.0 / (2.0 * radius))  # whole cells, >= 2 radii
-    # growth beyond the cap: cells of at most _MAX_REGRID_MARGIN times the radius seen
-    _, capped = _grown_config(config, carry, p, 1.5, history=(0.0, 0.9 * radius, 50.0))
-    assert capped.cells_per_axis[0] == int(1.0 / (3.0 * radius))
+    regridded = int(1.0 / (_REGRID_MARGIN * radius))  # whole cells of >= 1.8 radii
+    for history, cells in (
+            (None, cap.cells_per_axis[0]),
+            ((0.0, 0.999 * radius, 1.1), cap.cells_per_axis[0]),  # 1% more by t_end
+            ((0.0, 0.9 * radius, 1.1), regridded),  # twice the radius by t_end
+            ((0.0, 0.9 * radius, 50.0), regridded)):  # growth beyond the margin
+        _, new = _grown_config(config, carry, p, 1.5, history=history)
+        assert new.cells_per_axis[0] == cells, history
+        if cells == cap.cells_per_axis[0]:
+            assert new.cell_capacity > cap.cell_capacity
 
 
 def test_read_rejects_bad_files(tmp_path):
