@@ -51,3 +51,14 @@ def test_bench_resistivity_runs_at_toy_size(capsys):
     (row,) = rows
     assert "best per component, ryu-jones-2a: rho fixed-velocity" in out
     assert all(0.0 < row[f] < 1.0 for f in ("rho", "vz", "Bz"))
+
+
+def test_profile_step_runs_at_toy_size(capsys):
+    rows = _load("profile_step").main(["--resolution", "12", "--steps", "2", "--top", "5"])
+    out = capsys.readouterr().out
+    assert "ms (median wall" in out
+    assert 0 < len(rows) <= 5 and all(r["ms_per_step"] > 0 for r in rows)
+    # sorted by time, each with its calls per step and HLO output shape
+    assert [r["ms_per_step"] for r in rows] == sorted((r["ms_per_step"] for r in rows),
+                                                      reverse=True)
+    assert all(r["calls_per_step"] >= 1 and "[" in r["shape"] for r in rows)
