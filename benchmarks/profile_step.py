@@ -30,29 +30,16 @@ import tempfile
 import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+from bench_rhs import _state  # noqa: E402  (the state and its label, as bench_rhs times it)
 
-import jspmhd  # noqa: E402
 from jspmhd.integrate import Leapfrog  # noqa: E402
 from jspmhd.simulation import _pending_carry, _take_step, _unchecked  # noqa: E402
 
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%(\S+) = (\S+) ([\w-]+)\(", re.MULTILINE)
-
-
-def _state(args):
-    if args.state:
-        from jspmhd import io
-
-        particles, config = io.load_particles(args.state, args.snapshot)
-        label = f"{args.state} snapshot {args.snapshot}"
-    else:
-        particles, config = jspmhd.problems.orszag_tang(resolution=args.resolution)
-        label = f"orszag-tang {args.resolution}^2 initial state"
-    if args.dtype == "float32":
-        particles, config = jspmhd.astype((particles, config), jnp.float32)
-    return particles, _unchecked(config), label
 
 
 def _kernel_events(trace_dir: str, names) -> tuple[dict, dict]:
@@ -82,6 +69,7 @@ def main(argv=None) -> list[dict]:
     args = ap.parse_args(argv)
 
     particles, config, label = _state(args)
+    config = _unchecked(config)  # as run's chunks are compiled
     integrator = Leapfrog()
 
     def one_step(carry):

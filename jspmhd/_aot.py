@@ -44,7 +44,6 @@ def compiled(name: str, fn, args: tuple, compiler_options: dict | None = None):
     if found is not None:
         return found, 0.0
     start = time.perf_counter()
-    lowered = eqx.filter_jit(fn).lower(*args)
-    out = lowered.compile(compiler_options) if compiler_options else lowered.compile()
+    out = eqx.filter_jit(fn).lower(*args).compile(compiler_options)
     _CACHE[key] = out
     return out, time.perf_counter() - start

@@ -606,12 +606,6 @@ def _restart_carry(integrator, particles, config, rates, t, step, div_B) -> _Car
 # (-> 27^2 -> 17^2), one compile fewer (compile 21-24 -> 17-18 s, whole run -10%, two
 # interleaved pairs); the blast wave re-allocates three times either way
 _REGRID_MARGIN = 1.8
-# a re-allocation in a run that knows its end time extrapolates the largest search radius
-# linearly in time, from the last allocation to now, up to t_end; where that outgrows the
-# cells, the grid is regridded now (with the same margin), so that the run does not
-# re-allocate (and recompile) again when h reaches the cells. The margin itself stays: a
-# wider grid for a linear extrapolation (which overshoots a decelerating growth: the blast
-# wave's 5x at its first regrid) made every later step slower (blast: +2.5 s in 9 s)
 # the widest neighbour skin the host grows to (h may then grow by 1 + skin per step)
 _MAX_SKIN = 0.5
 
@@ -619,7 +613,12 @@ _MAX_SKIN = 0.5
 def _predicted_margin(history, seen_radius: float, t_now: float) -> float:
     """The search radius extrapolated linearly to the end of the run over the radius seen
     (>= 1; 1 where there is no growth), capped at ``_REGRID_MARGIN``. ``history``: (t0,
-    radius at t0, t_end), or None."""
+    radius at t0, t_end), or None.
+
+    A re-allocation regrids now where this outgrows the cells, so that the run does not
+    re-allocate (and recompile) again when h reaches them. The new grid keeps the regrid
+    margin: cells as wide as a linear extrapolation (which overshoots a decelerating growth:
+    5x at the blast wave's first regrid) made every later step slower (blast: +2.5 s in 9)."""
     if history is None:
         return 1.0
     t0, r0, t_end = (float(g) for g in history)
