@@ -66,9 +66,13 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--top", type=int, default=30)
     ap.add_argument("--dtype", default="float64", choices=("float32", "float64"))
+    ap.add_argument("--block-size", type=int, default=None,
+                    help="rows per block of the pair passes (Config.block_size)")
     args = ap.parse_args(argv)
 
     particles, config, label = _state(args)
+    if args.block_size is not None:
+        config = config.replace(block_size=args.block_size)
     config = _unchecked(config)  # as run's chunks are compiled
     integrator = Leapfrog()
 

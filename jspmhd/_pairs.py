@@ -126,13 +126,30 @@ def block_pairs(x_a: Array, x: Array, idx: Array, box: Box) -> Pairs:
 
 def block_count(n: int, k: int, block_size: int | None = None) -> int:
     """Number of row blocks for N particles with K slots: blocks of ``block_size`` rows, or by
-    default of about 2^13 pair slots (the pair temporaries of one block then stay in cache)."""
+    default of about 2^13 pair slots (the pair temporaries of one block then stay in cache;
+    `map_blocks` keeps the rows per block off multiples of 64)."""
     if block_size is None:
         block_size = max(64, _DEFAULT_BLOCK_SLOTS // max(k, 1))
     return max(1, -(-n // int(block_size)))
 
 
 _DEFAULT_BLOCK_SLOTS = 2**13
+
+
+def _blocks_of(rows: int, n_blocks: int) -> tuple[int, int]:
+    """(blocks, rows per block) for about ``n_blocks`` blocks of ``rows`` rows, with the rows
+    per block not a multiple of 64.
+
+    A block's per-row temporaries (B,), (B, 3), (B, K) are laid out one after the other; with
+    B a multiple of 128 their f64 sizes are multiples of 1 KiB, so the fused pair sums, which
+    stream a few dozen of them at the same row, find them all in a few cache sets. Orszag-Tang
+    128^2 (K = 24) took 68 ms per RHS with 256 rows per block against 44 ms with 257 and
+    38-40 ms with 329 (the default), also on one core; K = 32 by default had 256 rows (70
+    ms; 264 rows: 47 ms), K = 64 128 rows (176 ms; 129 rows: 128 ms)."""
+    size = -(-rows // max(int(n_blocks), 1))
+    if size % 64 == 0:
+        size += 1
+    return max(1, -(-rows // size)), size
 
 
 def map_blocks(fn, x_rows: Array, x: Array, idx: Array, box: Box, own, n_blocks: int):
@@ -153,7 +170,7 @@ def map_blocks(fn, x_rows: Array, x: Array, idx: Array, box: Box, own, n_blocks:
     rows, k = idx.shape
     if n_blocks <= 1:
         return fn(block_pairs(x_rows, x, idx, box), own)
-    size = -(-rows // n_blocks)
+    n_blocks, size = _blocks_of(rows, n_blocks)
     pad = n_blocks * size - rows
 
     def split(a, fill):
