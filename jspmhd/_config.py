@@ -110,7 +110,8 @@ class Config(eqx.Module):
         block_size: rows of the neighbour list per block of the pair passes (static; None:
             about 8192 pair slots per block, so that a block's temporaries stay in cache; a
             multiple of 64 is taken as one row more, which keeps the block's temporaries
-            out of each other's cache sets). Results depend on it at round-off level only (how XLA orders a row's sum).
+            out of each other's cache sets). Results depend on it at round-off level only
+            (how XLA orders a row's sum).
     """
 
     box: Box
