@@ -72,6 +72,7 @@ __all__ = [
     "NeighbourList",
     "allocate",
     "brute_force",
+    "listed_counts",
     "size",
     "build",
     "reallocate",
@@ -927,6 +928,27 @@ def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True):
     return occupancy, stencil_occupancy, neighbours
 
 
+def listed_counts(idx, positions, smoothing_length, box: Box, factor: float):
+    """Neighbour counts (N,) int32 at the search radii ``factor * h``, counted among the
+    listed pairs ``idx`` (N, K) (padded with N) of a list built with radii at least as large
+    for every particle: the same wrapping and pair arithmetic as `build`, so the counts are
+    those that `size` would count (jit-able; a setup counts the run's neighbours on its own
+    wider list instead of counting again on the host)."""
+    x = _wrap(jnp.asarray(positions), box)
+    n = x.shape[0]
+    r2_own = jnp.append((factor * jnp.asarray(smoothing_length, x.dtype)) ** 2, 0.0)
+    valid = idx < n
+    safe = jnp.minimum(idx, n - 1)
+    r2 = 0.0
+    for d in range(x.shape[1]):
+        diff = x[:, d][:, None] - x[safe, d]
+        if box.periodic[d]:
+            diff = _min_image(diff, box.size[d])
+        r2 = r2 + diff * diff
+    hit = valid & (r2 < jnp.maximum(r2_own[:n, None], r2_own[idx]))
+    return jnp.sum(hit, axis=1, dtype=jnp.int32)
+
+
 def _round_up(value: int, multiple: int) -> int:
     return -(-value // multiple) * multiple
 
@@ -967,22 +989,23 @@ def _wide_counts(cells_per_axis, coarse_cells_per_axis, positions, h, box, facto
 
 
 def _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier, minimum=None,
-                    quantile=None, coarse_cells_per_axis=None):
+                    quantile=None, coarse_cells_per_axis=None, counts=None):
     """Count the cell and stencil occupancies and the neighbours exactly on this grid (host
     side, numpy): the capacity with those counts times ``multiplier`` (and at least the
     capacities of ``minimum``, if given); with ``quantile`` the rows are as wide as that
     quantile of the counts (plus headroom) and the crowded rest goes into tail rows. With
     ``coarse_cells_per_axis`` a two-grid capacity (`NeighbourCapacity`): the neighbours are
     counted on the coarse grid, the wide particles (at least N/32 rows) and the coarse
-    stencils sized too."""
+    stencils sized too. Given ``counts`` (N,) (the neighbour counts at these radii), only
+    the occupancies are counted."""
     x = jnp.asarray(positions)
     h = jnp.asarray(h, dtype=x.dtype)
     probe = NeighbourCapacity(1, 1, cells_per_axis, support, skin)
     n = x.shape[0]
     two = {}
     if coarse_cells_per_axis is not None:
-        _, coarse_occ, counts = _host_counts(coarse_cells_per_axis, x, h, box,
-                                             probe.radius_factor)
+        _, coarse_occ, counted = _host_counts(coarse_cells_per_axis, x, h, box,
+                                              probe.radius_factor, pairs=counts is None)
         occ, stencil_occ, _ = _host_counts(cells_per_axis, x, h, box, probe.radius_factor,
                                            pairs=False)
         n_wide, wide_occ = _wide_counts(cells_per_axis, coarse_cells_per_axis, x, h, box,
@@ -997,7 +1020,9 @@ def _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier
         two = {k: v if k == "coarse_cells_per_axis" else _round_up(v, 8)
                for k, v in two.items()}
     else:
-        occ, stencil_occ, counts = _host_counts(cells_per_axis, x, h, box, probe.radius_factor)
+        occ, stencil_occ, counted = _host_counts(cells_per_axis, x, h, box,
+                                                 probe.radius_factor, pairs=counts is None)
+    counts = counted if counts is None else np.asarray(counts, dtype=np.int64)
     k, rows, width = _main_width(counts, multiplier, quantile, n)
     c = math.ceil(multiplier * occ)
     t = math.ceil(multiplier * stencil_occ)
@@ -1043,6 +1068,7 @@ def size(
     max_cells: int | None = None,
     quantile: float | None = 0.95,
     fine_quantile: float | None = 0.9,
+    neighbour_counts=None,
 ) -> NeighbourCapacity:
     """The `NeighbourCapacity` of a neighbour list for these particles (host side, numpy;
     nothing is compiled). `allocate` is this and `build`.
@@ -1078,6 +1104,8 @@ def size(
             slots (0.95); None: every row as wide as the largest count needs.
         fine_quantile: the quantile of the search radii that sizes the fine grid of two
             grids (0.9); None: always one grid.
+        neighbour_counts: the neighbour counts (N,) at these radii, where they are known
+            already (`listed_counts` on a wider list); None: counted here.
 
     Returns:
         The `NeighbourCapacity` (what a static config stores).
@@ -1097,9 +1125,10 @@ def size(
     fine = _fine_grid(nc, x, h, box, support, skin, cell_margin, max_cells, fine_quantile)
     if fine is not None:
         return _sized_capacity(fine, x, h, box, support, skin, capacity_multiplier,
-                               quantile=quantile, coarse_cells_per_axis=nc)
+                               quantile=quantile, coarse_cells_per_axis=nc,
+                               counts=neighbour_counts)
     return _sized_capacity(nc, x, h, box, support, skin, capacity_multiplier,
-                           quantile=quantile)
+                           quantile=quantile, counts=neighbour_counts)
 
 
 # the fine grid of two grids: cells this much wider than the fine_quantile search radius

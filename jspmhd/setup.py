@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -29,6 +30,12 @@ def lattice(box: Box, n_per_axis, *, offset: float = 0.5) -> np.ndarray:
 
 
 _SETUP_SKIN = 0.5
+# the first pass trusts the first guess more: a skin of 0.5 tests (1.5 / 1.3)^ndim times the
+# pairs of 0.3 (2.25x in 3D), and the lattices' guesses are right to 1e-4 (the rotor's,
+# from its two lattice spacings, to 1.3x); a pass whose h reaches the skin is followed by
+# passes with the full skin, as before (the shock tubes: h grows 1.45x at the discontinuity
+# in 1D, where the wide skin costs little)
+_FIRST_SKIN = {1: 0.5, 2: 0.3, 3: 0.2}
 # a setup's density pass runs once or twice: where its distance tests are few, it is
 # compiled without LLVM's optimisations: it compiles 2.7x faster (Orszag-Tang 128^2: 0.94 ->
 # 0.35 s) and runs 2.2x slower (45 -> 100 ms), ~0.5 s less per problem setup; a large pass
@@ -39,14 +46,21 @@ _UNOPTIMISED_TESTS = 2**24
 
 def _density_pass_fn(capacity, x, m, h, config: Config):
     nl = _nb.build(capacity, x, h, config.box)
-    _, _, dens = density_on_list(x, m, nl.dense(), h, config, skin=capacity.skin)
-    return dens, nl.overflow, unconverged(config, dens.info, nl.overflow)
+    idx = nl.dense()
+    _, _, dens = density_on_list(x, m, idx, h, config, skin=capacity.skin)
+    # the run's neighbour counts at the solved h, on this (wider) list: exact where every
+    # run radius lies inside the list's radius of its particle
+    factor = capacity.support * (1.0 + _nb.DEFAULT_SKIN)
+    counts = _nb.listed_counts(idx, x, dens.h, config.box, factor)
+    covered = jnp.all(factor * dens.h * (1.0 + 1e-9) <= capacity.radius_factor * h)
+    return dens, nl.overflow, unconverged(config, dens.info, nl.overflow), counts, covered
 
 
 def _density_pass(capacity, x, m, h, config: Config):
     """Neighbour list and h solve for ``capacity`` (compiled once per capacity and shapes;
     with ``_SETUP_COMPILER_OPTIONS`` up to ``_UNOPTIMISED_TESTS`` distance tests). Returns
-    (DensityResult, overflow, unconverged)."""
+    (DensityResult, overflow, unconverged, the neighbour counts (N,) at the run's search
+    radii (support (1 + DEFAULT_SKIN) h), whether this list holds all of them)."""
     args = (capacity, x, m, h, config)
     small = x.shape[0] * capacity.candidates() <= _UNOPTIMISED_TESTS
     fn, _ = _aot.compiled("setup-density", _density_pass_fn, args,
@@ -64,17 +78,18 @@ def solve_density(x, m, h, config: Config):
     x, m, h = np.asarray(x), np.asarray(m), np.asarray(h)
     kernel, box = config.kernel, config.box
     cfg = config.replace(neighbours=None)
-    for _ in range(20):
+    for attempt in range(20):
         support = kernel.support * float(np.max(h))
         box.check_support(support * 1.1)
-        # as wide as the box allows, up to _SETUP_SKIN
+        # as wide as the box allows, up to _SETUP_SKIN (_FIRST_SKIN in the first pass)
+        widest = _FIRST_SKIN.get(box.ndim, _SETUP_SKIN) if attempt == 0 else _SETUP_SKIN
         periodic = [float(L) for L, p in zip(np.asarray(box.size), box.periodic) if p]
-        room = min(periodic) / (2.0 * support) - 1.0 if periodic else _SETUP_SKIN
-        skin = float(np.clip(0.9 * room, 0.1, _SETUP_SKIN))
+        room = min(periodic) / (2.0 * support) - 1.0 if periodic else widest
+        skin = float(np.clip(0.9 * room, 0.1, widest))
         # a wide skin: h may double in one pass (a first guess far from the solution
         # converges in one or two passes instead of creeping up by the run's skin)
         capacity = _nb.size(x, h, box, support=kernel.support, skin=skin, quantile=None)
-        dens, overflow, failed = _density_pass(capacity, x, m, h, cfg)
+        dens, overflow, failed, counts, covered = _density_pass(capacity, x, m, h, cfg)
         h = np.asarray(dens.h)
         info = np.asarray(dens.info)
         if info[2] == 0.0 and not bool(overflow):
@@ -86,7 +101,10 @@ def solve_density(x, m, h, config: Config):
                            f"(last relative change {float(info[1]):.2e})")
     # headroom for an evolving flow: cells 25% wider than the search radius (h may grow
     # that much before the grid must be rebuilt) and 1.5x the counted neighbours
-    capacity = _nb.size(x, h, box, support=kernel.support, cell_margin=1.25)
+    # (the neighbour counts from the pass: counting them again on the host took 0.1 s in
+    # 2D and 1.4 s for the 3D blast wave, with a compiled count)
+    capacity = _nb.size(x, h, box, support=kernel.support, cell_margin=1.25,
+                        neighbour_counts=np.asarray(counts) if bool(covered) else None)
     return dens.h, dens.rho, dens.omega, capacity
 
 
@@ -124,26 +142,38 @@ def make_particles(
     v = np.zeros((n, 3)) if v is None else np.broadcast_to(np.asarray(v, float), (n, 3))
     B = np.zeros((n, 3)) if B is None else np.broadcast_to(np.asarray(B, float), (n, 3))
     if h is None:
-        mean_rho = float(np.sum(m)) / float(config.box.volume)
+        volume = float(np.prod(np.asarray(config.box.upper) - np.asarray(config.box.lower)))
+        mean_rho = float(np.sum(m)) / volume
         h = float(config.hfact) * (m / mean_rho) ** (1.0 / ndim)
-    h, rho, _, capacity = solve_density(x, m, np.asarray(h, float), config)
-    h, rho = np.asarray(h), np.asarray(rho)
     if (u is None) == (P is None):
         raise ValueError("make_particles: give exactly one of u and P")
+    h, rho, _, capacity = solve_density(x, m, np.asarray(h, float), config)
+    u = None if u is None else np.broadcast_to(np.asarray(u, dtype=float), (n,))
+    P = None if P is None else np.broadcast_to(np.asarray(P, dtype=float), (n,))
+    fixed = np.zeros((n,), bool) if fixed is None else np.asarray(fixed, bool)
+    # (np.ascontiguousarray: a broadcast view would be expanded by a compiled broadcast)
+    arrays = {k: jnp.asarray(np.ascontiguousarray(a))
+              for k, a in dict(x=x, v=v, m=m, B=B, u=u, P=P, fixed=fixed).items()
+              if a is not None}
+    arrays.update(_thermodynamics(config, rho, arrays.pop("u", None), arrays.pop("P", None),
+                                  arrays["v"], arrays.pop("B")))
+    particles = Particles(**arrays, h=jnp.asarray(h), rho=jnp.asarray(rho),
+                          energy_variable=config.energy_variable)
+    return particles, config.replace(neighbours=capacity)
+
+
+@jax.jit
+def _thermodynamics(config: Config, rho, u, P, v, B) -> dict:
+    """u (from P where u is None), the energy variable, P, B/rho and the switches' initial
+    values of N particles, in one compiled function (eagerly, each operation compiled on its
+    own: a dozen compiles, ~0.15 s of a setup)."""
+    n = rho.shape[0]
     if u is None:
-        u = config.eos.internal_energy(rho, np.broadcast_to(np.asarray(P, float), (n,)))
-    u = np.broadcast_to(np.asarray(u, dtype=float), (n,))
-    Brho = B / rho[:, None]
+        u = config.eos.internal_energy(rho, P)
     if config.energy_variable == "total":
-        energy = u + 0.5 * np.sum(v**2, axis=-1) + 0.5 * np.sum(B**2, axis=-1) / rho
+        energy = u + 0.5 * jnp.sum(v**2, axis=-1) + 0.5 * jnp.sum(B**2, axis=-1) / rho
     else:
         energy = u
-    fixed = np.zeros((n,), bool) if fixed is None else np.asarray(fixed, bool)
-    arrays = dict(x=x, v=v, m=m, Brho=Brho, energy=energy, h=h, rho=rho,
-                  pressure=config.eos.pressure(rho, u), fixed=fixed)
-    particles = Particles(
-        **{k: jnp.asarray(a) for k, a in arrays.items()},
-        alpha=config.viscosity.initial(n), alpha_B=config.resistivity.initial(n),
-        alpha_u=config.conductivity.initial(n), energy_variable=config.energy_variable,
-    )
-    return particles, config.replace(neighbours=capacity)
+    return dict(Brho=B / rho[:, None], energy=energy, pressure=config.eos.pressure(rho, u),
+                alpha=config.viscosity.initial(n), alpha_B=config.resistivity.initial(n),
+                alpha_u=config.conductivity.initial(n))

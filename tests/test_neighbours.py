@@ -174,6 +174,24 @@ def test_compiled_sizing_counts_equal_the_numpy_ones(ndim, periodic, dist, n, mo
     assert nb.size(x, h, box, support=SUPPORT) == numpy_cap
 
 
+@pytest.mark.parametrize("ndim,periodic,dist,n", [CASES[0], CASES[5], CASES[7], CASES[8]])
+def test_counts_on_a_wider_list_equal_the_sizing_counts(ndim, periodic, dist, n):
+    """`listed_counts` on a list with a wider skin, at radii grown by up to that skin (as a
+    setup's h solve leaves them), gives brute force's counts at those radii, and `size` fed
+    with them the capacity that it counts by itself."""
+    x, h, box = make_case(ndim, periodic, dist, n, seed=ndim * 10 + len(dist))
+    wide = nb.allocate(x, h, box, support=SUPPORT, skin=0.3, quantile=None)
+    rng = np.random.default_rng(5)
+    grown = h * rng.uniform(0.8, 1.25, h.shape)  # 1.25 * 1.03 < 1.3
+    counts = np.asarray(nb.listed_counts(wide.dense(), x, grown, box,
+                                         SUPPORT * (1 + nb.DEFAULT_SKIN)))
+    brute = nb.brute_force(x, grown, box, support=SUPPORT)
+    np.testing.assert_array_equal(counts, np.asarray(brute.count))
+    assert counts.max() > 0
+    fed = nb.size(x, grown, box, support=SUPPORT, neighbour_counts=counts)
+    assert fed == nb.size(x, grown, box, support=SUPPORT)
+
+
 # --------------------------------------------------------------------------------------
 # overflow
 

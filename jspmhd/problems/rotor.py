@@ -85,5 +85,10 @@ def rotor(
     rho, v = rotor_profile(x, rho_in=rho_in, rho_out=rho_out, r0=r0, r1=r1, v0=v0)
     B = np.zeros((len(x), 3))
     B[:, 0] = B0
-    h0 = float(config.hfact) * np.sqrt(m / rho)
+    # the first guess from each particle's own lattice spacing (the taper's density comes
+    # from the coarse spacing, not from rotor_profile): the setup's h solve then converges
+    # in one pass (from the profile's density it hit its bound in the taper, and a second
+    # pass, with its own compile, took the setup 3.7 -> 2.2 s)
+    spacing = np.concatenate([np.full(len(fine), dx_in), np.full(len(coarse), dx_out)])
+    h0 = float(config.hfact) * spacing
     return make_particles(config, x, m, v=v, B=B, P=P0, h=h0)
