@@ -264,7 +264,9 @@ def _run_command(args) -> int:
         except (TypeError, ValueError) as exc:
             if not (changes or kwargs):
                 raise
-            raise UsageError(f"--set: {exc}") from None
+            # a setup's message names its parameter; --resolution is one of them
+            given = "--resolution" if str(exc).startswith("resolution:") else "--set"
+            raise UsageError(f"{given}: {exc}") from None
         metadata = {"problem_parameters": {**kwargs, **changes}, "dtype": args.dtype}
         riemann = spec.riemann_problem(config, **kwargs)
         if riemann is not None:  # plots overlay the exact solution

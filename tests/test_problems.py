@@ -45,7 +45,7 @@ def test_registry_lists_every_problem():
     assert get_problem("brio-wu").ndim == 1 and get_problem("rotor").ndim == 2
     params = get_problem("brio-wu").parameters
     assert math.isclose(params["resolution"], 1 / 0.0007)
-    assert get_problem("blast-wave").parameters["resolution"] == 100
+    assert get_problem("blast-wave-3d").parameters["resolution"] == 48
     for spec in PROBLEMS.values():
         assert spec.description
 
@@ -234,6 +234,29 @@ def test_shock_tube_inflow_keeps_a_uniform_stream_uniform():
     still = simulate(p, cfg.replace(drift_fixed=False, checks="off", neighbours=wide),
                      0.2).particles
     assert float(np.min(np.asarray(still.rho)[inside])) < 0.9
+
+
+def test_blast_wave_defaults_follow_ndim(monkeypatch):
+    """``blast-wave`` is 100^2 with r < 0.05 in 2D, and with ``ndim=3`` the 3D problem's
+    48^3 with r < 0.1 (``--set ndim=3`` alone is not 10^6 particles)."""
+    import importlib
+
+    module = importlib.import_module("jspmhd.problems.blast_wave")  # (the module, which
+    # jspmhd.problems.blast_wave, the function, shadows as an attribute)
+
+    def lattice_only(config, x, m, B, P):
+        return dict(n=len(x), hot=int(np.sum(P > 10.0)), ndim=x.shape[1]), None
+
+    monkeypatch.setattr(module, "make_particles", lattice_only)
+    flat = module.blast_wave()[0]
+    assert flat["ndim"] == 2 and flat["n"] == 100**2
+    assert abs(flat["hot"] - np.pi * 0.05**2 * 100**2) < 10
+    cube = module.blast_wave(ndim=3)[0]
+    assert cube == module.blast_wave_3d()[0]
+    assert cube["ndim"] == 3 and cube["n"] == 48**3
+    assert abs(cube["hot"] - 4 / 3 * np.pi * 0.1**3 * 48**3) < 30
+    with pytest.raises(ValueError, match="resolution: must be a positive integer"):
+        module.blast_wave(50.5)
 
 
 def test_blast_wave_3d_sets_up_and_conserves():

@@ -14,15 +14,16 @@ __all__ = ["blast_wave", "blast_wave_3d"]
 
 @register_problem(
     "blast-wave",
-    description="MHD blast wave, P = 1000 in r < 0.05, Bx = 10/sqrt(4 pi) (paper Fig. 2); "
-    "2D, or a sphere in a periodic cube with --set ndim=3 (see blast-wave-3d)",
+    description="MHD blast wave, P = 1000 in r < 0.05, Bx = 10/sqrt(4 pi), 100^2 particles "
+    "(paper Fig. 2); with --set ndim=3 a sphere r < 0.1 in a periodic cube of 48^3 (as "
+    "blast-wave-3d)",
     t_end=0.02,
     ndim=None,
 )
 def blast_wave(
-    resolution: int = 100,
+    resolution: int | None = None,
     *,
-    radius: float = 0.05,
+    radius: float | None = None,
     p_in: float = 1000.0,
     p_out: float = 1.0,
     rho0: float = 1.0,
@@ -38,15 +39,15 @@ def blast_wave(
     ``resolution``^2 square lattice in the periodic box [-0.5, 0.5]^2; t_end = 0.02.
 
     Args:
-        resolution: particles per side (100).
-        radius, p_in, p_out, rho0, B0, gamma: the problem's parameters.
+        resolution: particles per side (None: 100 in 2D, 48 in 3D).
+        radius: radius of the over-pressured region (None: 0.05 in 2D, 0.1 in 3D).
+        p_in, p_out, rho0, B0, gamma: the problem's parameters.
         smoothing: width (in particle spacings) of a tanh smoothing of the pressure jump
             (0: sharp, as in the paper).
         ndim: 2 (the paper's) or 3 (a sphere of radius ``radius`` in the periodic cube
-            [-0.5, 0.5]^3, ``resolution``^3 particles; ``jspmhd run blast-wave --set
-            ndim=3`` keeps the 2D defaults, radius 0.05 and 100^3 = 10^6 particles, so give
-            ``--resolution``; `blast_wave_3d` (``blast-wave-3d``) is the same problem with
-            3D defaults, 48^3 particles and radius 0.1).
+            [-0.5, 0.5]^3, ``resolution``^3 particles: 48^3 = 110 592 by default, and the
+            radius 0.1 holds about 500 of them, as the 2D radius 0.05 holds about 80 at
+            100^2; ``jspmhd run blast-wave --set ndim=3`` is `blast_wave_3d`).
         config: base `Config` (default: `MHD_DEFAULTS` on the seed defaults, total energy
             equation);
             **config_changes: passed to ``Config.replace``.
@@ -55,6 +56,13 @@ def blast_wave(
     """
     if ndim not in (2, 3):
         raise ValueError(f"ndim: the blast wave is set up in 2 or 3 dimensions, got {ndim}")
+    if resolution is None:
+        resolution = 100 if ndim == 2 else 48
+    if resolution != int(resolution) or resolution < 1:
+        raise ValueError(f"resolution: must be a positive integer, got {resolution}")
+    resolution = int(resolution)
+    if radius is None:
+        radius = 0.05 if ndim == 2 else 0.1
     box = Box([-0.5] * ndim, [0.5] * ndim, periodic=True)
     config = default_config(box, config, gamma=gamma, **config_changes)
     x = lattice(box, resolution)
