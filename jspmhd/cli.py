@@ -324,6 +324,15 @@ def _cmd_info(args) -> int:
         rel = (e[-1] - e[0]) / abs(e[0]) if e[0] != 0 else float("nan")
         print(f"diagnostics: {len(e)} rows; total energy {e[0]:.10g} -> {e[-1]:.10g} "
               f"(relative change {rel:.3g})")
+        parts = [k for k in ("kinetic_energy", "thermal_energy", "magnetic_energy")
+                 if k in d and len(d[k])]
+        if parts:
+            print("             " + ", ".join(
+                f"{k.split('_')[0]} {d[k][0]:.6g} -> {d[k][-1]:.6g}" for k in parts))
+        if cfg.get("cleaning", "none") != "none" and "cleaning_energy" in d:
+            c = d["cleaning_energy"]
+            print(f"             cleaning ({cfg['cleaning']}): energy {c[0]:.3g} -> {c[-1]:.3g}, "
+                  f"largest {max(c):.3g} (included in the total)")
         if "divB_max" in d:
             print(f"             divB: mean {d['divB_mean'][-1]:.3g}, max "
                   f"{d['divB_max'][-1]:.3g} (last row)")

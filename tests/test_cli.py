@@ -88,6 +88,7 @@ def test_run_info_plot_restart(capsys, tmp_path):
     assert main(["info", str(out)]) == 0
     info = capsys.readouterr().out
     assert "orszag-tang" in info and "snapshots:   3" in info
+    assert "kinetic" in info and "magnetic" in info and "cleaning (" not in info  # (off)
 
     png2 = tmp_path / "p.png"
     assert main(["plot", str(out), "--snapshot", "1", "--field", "P", "--out",
@@ -104,3 +105,16 @@ def test_run_info_plot_restart(capsys, tmp_path):
     steps = data.diagnostics["step"]
     np.testing.assert_array_equal(steps, np.arange(len(steps)))
     _fails(capsys, ["run", "--restart", str(out), "--set", "courant=0.1"], "--restart")
+
+
+def test_info_reports_the_cleaning_energy(capsys, tmp_path):
+    out = tmp_path / "otc.h5"
+    assert main(["run", "orszag-tang", "--resolution", "8", "--t-end", "0.01", "--no-plot",
+                 "--out", str(out), "--set", "cleaning=hyperbolic"]) == 0
+    capsys.readouterr()
+    assert main(["info", str(out)]) == 0
+    line = [s for s in capsys.readouterr().out.splitlines() if "cleaning (hyperbolic)" in s]
+    assert len(line) == 1 and "included in the total" in line[0]
+    last = float(line[0].split("->")[1].split(",")[0])
+    stored = io.read(out).diagnostics["cleaning_energy"][-1]
+    assert last > 0 and last == float(f"{stored:.3g}")
