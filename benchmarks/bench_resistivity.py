@@ -13,7 +13,8 @@ resolution) and each resistivity choice
     v_sig,B: ``shear`` |v_ab x r_hat| (Phantom; the problems' default), ``velocity``
              |v_a - v_b| (ndspmhd's) or ``fast`` (the viscosity's signal speed, the paper's)
 
-everything else as the problem sets it up, it prints the volume-weighted L1 errors over
+everything else as the problem sets it up (Ryu & Jones in ndspmhd's domain [-1.5, 1.5]
+unless ``--default-domain``), it prints the volume-weighted L1 errors over
 |x| < 0.45 (`jspmhd.validation.l1_error_1d`) of rho, P, vx, vy, vz, By, Bz against the exact
 solution (`jspmhd.exact.mhd_riemann`), and ndspmhd's figures next to them (Brio-Wu: the
 reference README's; Ryu & Jones 2a: ``NDSPMHD_RYU_JONES_2A``). One run at the Brio-Wu spacing
@@ -48,19 +49,24 @@ SWITCHES = {"switch": lambda: TriccoPrice2013(alpha_max=1.0), "fixed": lambda: C
 SIGNALS = ("shear", "velocity", "fast")
 CHOICES = tuple(f"{a}-{s}" for a in SWITCHES for s in SIGNALS)
 PROBLEMS = ("ryu-jones-2a", "brio-wu")
+#: the domain of ndspmhd's Ryu & Jones run (the problem's default is (-0.5, 0.5), where the
+#: boundary layers come within 0.05 of the measured |x| < 0.45 and raise every error ~25%)
+DOMAINS = {"ryu-jones-2a": (-1.5, 1.5)}
 
 
 def measure(problem: str, choice: str, factor: float = 1.0,
-            t_end: float | None = None) -> dict[str, float]:
+            t_end: float | None = None, domain: bool = True) -> dict[str, float]:
     """L1 errors of FIELDS for one problem and resistivity choice ("fixed-velocity", ...) at
-    t_end (default: the problem's)."""
+    t_end (default: the problem's), in ndspmhd's domain (`DOMAINS`), or with ``domain=False``
+    in the problem's default one."""
     if choice not in CHOICES:
         raise ValueError(f"choice: got {choice!r}; allowed: {', '.join(CHOICES)}")
     switch, signal = choice.split("-")
     spec = get_problem(problem)
     resolution = spec.parameters["resolution"] * factor
+    extent = {"x_range": DOMAINS[problem]} if domain and problem in DOMAINS else {}
     particles, config = spec.setup(resolution, resistivity=SWITCHES[switch](),
-                                   resistivity_signal=signal)
+                                   resistivity_signal=signal, **extent)
     rp = spec.riemann_problem(config)
     t_end = spec.t_end if t_end is None else t_end
     final, _ = run(particles, config, t_end, progress=False, log=None)
@@ -79,6 +85,9 @@ def main(argv=None) -> list[dict]:
                     help="resolution relative to the Brio-Wu spacing (default 1)")
     ap.add_argument("--t-end", type=float, default=None,
                     help="end time (default: the problem's, 0.2 and 0.1)")
+    ap.add_argument("--default-domain", action="store_true",
+                    help="the problems' default x_range instead of ndspmhd's (Ryu & Jones: "
+                         "(-0.5, 0.5) instead of (-1.5, 1.5))")
     args = ap.parse_args(argv)
     rows = []
     print(f"{'problem':<14} {'alpha_B-v_sig,B':<16}" + "".join(f"{f:>9}" for f in FIELDS)
@@ -86,7 +95,8 @@ def main(argv=None) -> list[dict]:
     for problem in args.problems.split(","):
         for choice in args.choices.split(","):
             start = time.perf_counter()
-            err = measure(problem, choice, args.factor, args.t_end)
+            err = measure(problem, choice, args.factor, args.t_end,
+                          domain=not args.default_domain)
             wall = time.perf_counter() - start
             rows.append({"problem": problem, "choice": choice, "wall": wall, **err})
             print(f"{problem:<14} {choice:<16}" + "".join(f"{err[f]:9.5f}" for f in FIELDS)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 from .._config import Config
+from ..switches import Constant, MorrisMonaghan
 from ._registry import register_problem
 from .brio_wu import BRIO_WU_RESOLUTION
 from .shock_tube import riemann_of, shock_tube
@@ -47,10 +48,17 @@ def ryu_jones_2a(
     state: 714 + 666 free particles); the left state flows in at vx = 1.2, so the left
     boundary layer is extended for it (``inflow_time = t_end``, drifting fixed particles, see
     `shock_tube`). Dissipation: the `shock_tube` defaults (``MHD_DEFAULTS`` with
-    ``SHOCK_TUBE_RESISTIVITY``: fixed alpha_B = 1, v_sig,B = |v_a - v_b|; viscosity switch
-    alpha in [0.1, 1]) unless ``config`` or ``config_changes`` say otherwise. L1 errors at
-    the default spacing (``benchmarks/bench_resistivity.py``): rho 0.0020, P 0.0030,
-    vx 0.0017, vy 0.0025, vz 0.0030, By 0.0033, Bz 0.0039.
+    ``SHOCK_TUBE_RESISTIVITY``: fixed alpha_B = 1, v_sig,B = |v_a - v_b|) with the viscosity
+    switch's alpha in [0.1, 2] and a fixed conductivity alpha_u = 1, unless ``config`` or
+    ``config_changes`` say otherwise: measured against the exact solution, these brought vx
+    from 1.4x ndspmhd's L1 error to below it (the left fast shock's jump of 0.59 in vx is
+    most of it), and P, vy, By down too (``benchmarks/bench_resistivity.py``).
+
+    L1 errors over |x| < 0.45 at the default spacing, in ``x_range`` (-1.5, 1.5) (as
+    ndspmhd's figures were measured; in (-0.5, 0.5) the boundary layers come within 0.05 of
+    that range and every error is ~25% larger): rho 0.0017, P 0.0021, vx 0.00088, vy 0.0019,
+    vz 0.0024, By 0.0023, Bz 0.0030 (ndspmhd 0.0039, 0.0059, 0.00095, 0.0029, 0.0026,
+    0.0037, 0.0032).
 
     Args:
         resolution: particles per unit length on the left (1/0.0007).
@@ -59,6 +67,9 @@ def ryu_jones_2a(
 
     Returns: (particles, config).
     """
+    if config is None:
+        config_changes.setdefault("viscosity", MorrisMonaghan(alpha_min=0.1, alpha_max=2.0))
+        config_changes.setdefault("conductivity", Constant(1.0))
     return shock_tube(
         RYU_JONES_2A_LEFT, RYU_JONES_2A_RIGHT, gamma=RYU_JONES_2A_GAMMA, x_range=x_range,
         resolution=resolution, x0=0.0, smoothing=smoothing, boundary_width=boundary_width,
