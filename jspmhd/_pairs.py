@@ -7,8 +7,8 @@ an elementwise add and every neighbour sum a reduction over the contiguous last 
 XLA:CPU vectorises (a trailing axis of length 2 or 3 does not).
 
 Pair sums run block by block over the rows (`map_rows`: a ``lax.map`` over blocks of about
-2^13 pair slots, then the tail rows of the crowded particles), so that the temporaries of
-a block stay in cache; the formulas see (B, K) blocks with the same layout as above.
+256 KiB of pair slots per float array, then the tail rows of the crowded particles), so that
+the temporaries stay bounded; the formulas see (B, K) blocks with the same layout as above.
 """
 
 from __future__ import annotations
@@ -124,16 +124,24 @@ def block_pairs(x_a: Array, x: Array, idx: Array, box: Box) -> Pairs:
     return Pairs(idx=idx, mask=mask, dx=dx, r=r, rhat=dx * inv_r[None])
 
 
-def block_count(n: int, k: int, block_size: int | None = None) -> int:
+def block_count(n: int, k: int, block_size: int | None = None, itemsize: int = 8) -> int:
     """Number of row blocks for N particles with K slots: blocks of ``block_size`` rows, or by
-    default of about 2^13 pair slots (the pair temporaries of one block then stay in cache;
-    `map_blocks` keeps the rows per block off multiples of 64)."""
+    default of about `_DEFAULT_BLOCK_SLOTS` pair slots for ``itemsize``-byte floats
+    (`map_blocks` keeps the rows per block off multiples of 64)."""
     if block_size is None:
-        block_size = max(64, _DEFAULT_BLOCK_SLOTS // max(k, 1))
+        slots = _DEFAULT_BLOCK_SLOTS.get(int(itemsize), _DEFAULT_BLOCK_SLOTS[8])
+        block_size = max(64, slots // max(k, 1))
     return max(1, -(-n // int(block_size)))
 
 
-_DEFAULT_BLOCK_SLOTS = 2**13
+# pair slots per block: 256 KiB per (B, K) float array, 2^15 slots in float64 and 2^16 in
+# float32. Each block costs a few dozen kernel launches whatever its size, and the blocks of
+# 2^13 slots chosen before (64 KiB) spent much of the step on them. 40 fixed steps,
+# interleaved, 2^13 -> 2^15 slots in float64: Orszag-Tang 128^2 (K = 24) 42-44 -> 36-37 ms
+# per step, the blast wave's late state (K = 28) 65.6 -> 56.2 ms, the 3D blast 24^3 (K = 88)
+# 286 -> 275 ms; 2^16 was 39 ms on Orszag-Tang. float32, 2^13 -> 2^16: Orszag-Tang 32-34 ->
+# 27 ms, the blast's late state 42.6 -> 35.5 ms
+_DEFAULT_BLOCK_SLOTS = {8: 2**15, 4: 2**16}
 
 
 def _blocks_of(rows: int, n_blocks: int) -> tuple[int, int]:
@@ -144,8 +152,8 @@ def _blocks_of(rows: int, n_blocks: int) -> tuple[int, int]:
     B a multiple of 128 their f64 sizes are multiples of 1 KiB, so the fused pair sums, which
     stream a few dozen of them at the same row, find them all in a few cache sets. Orszag-Tang
     128^2 (K = 24) took 68 ms per RHS with 256 rows per block against 44 ms with 257 and
-    38-40 ms with 329 (the default), also on one core; K = 32 by default had 256 rows (70
-    ms; 264 rows: 47 ms), K = 64 128 rows (176 ms; 129 rows: 128 ms)."""
+    38-40 ms with 329 (the default of 2^13 slots then), also on one core; K = 32 then had 256
+    rows by default (70 ms; 264 rows: 47 ms), K = 64 128 rows (176 ms; 129 rows: 128 ms)."""
     size = -(-rows // max(int(n_blocks), 1))
     if size % 64 == 0:
         size += 1

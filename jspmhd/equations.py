@@ -159,7 +159,8 @@ def _solved_state(particles: Particles, config: Config) -> dict:
 
 
 def _n_blocks(particles: Particles, st: dict, config: Config) -> int:
-    return _blocks.block_count(particles.n, st["nlist"].idx.shape[1], config.block_size)
+    return _blocks.block_count(particles.n, st["nlist"].idx.shape[1], config.block_size,
+                               particles.x.dtype.itemsize)
 
 
 def _gradient_pass(particles: Particles, config: Config, st: dict):
