@@ -7,8 +7,9 @@ an elementwise add and every neighbour sum a reduction over the contiguous last 
 XLA:CPU vectorises (a trailing axis of length 2 or 3 does not).
 
 Pair sums run block by block over the rows (`map_rows`: a ``lax.map`` over blocks of about
-256 KiB of pair slots per float array, then the tail rows of the crowded particles), so that
-the temporaries stay bounded; the formulas see (B, K) blocks with the same layout as above.
+2^13 pair slots in float64, 2^16 in float32, then the tail rows of the crowded particles), so
+that the temporaries stay bounded; the formulas see (B, K) blocks with the same layout as
+above.
 """
 
 from __future__ import annotations
@@ -134,14 +135,15 @@ def block_count(n: int, k: int, block_size: int | None = None, itemsize: int = 8
     return max(1, -(-n // int(block_size)))
 
 
-# pair slots per block: 256 KiB per (B, K) float array, 2^15 slots in float64 and 2^16 in
-# float32. Each block costs a few dozen kernel launches whatever its size, and the blocks of
-# 2^13 slots chosen before (64 KiB) spent much of the step on them. 40 fixed steps,
-# interleaved, 2^13 -> 2^15 slots in float64: Orszag-Tang 128^2 (K = 24) 42-44 -> 36-37 ms
-# per step, the blast wave's late state (K = 28) 65.6 -> 56.2 ms, the 3D blast 24^3 (K = 88)
-# 286 -> 275 ms; 2^16 was 39 ms on Orszag-Tang. float32, 2^13 -> 2^16: Orszag-Tang 32-34 ->
-# 27 ms, the blast's late state 42.6 -> 35.5 ms
-_DEFAULT_BLOCK_SLOTS = {8: 2**15, 4: 2**16}
+# pair slots per block: 2^13 in float64, 2^16 in float32. Each block costs a few dozen kernel
+# launches whatever its size, and at float32's speed the small blocks spent much of the step
+# on them: 40 fixed steps, interleaved, 2^13 -> 2^16 slots in float32: Orszag-Tang 128^2 (K =
+# 24) 32-34 -> 27 ms per step, the blast wave's late state (K = 28) 42.6 -> 35.5 ms. float64
+# would gain too (2^15 slots: Orszag-Tang 42-44 -> 36-37 ms, the blast's late state 65.6 ->
+# 56.2 ms, bitwise the same results there), but compiled without LLVM's optimisations (as the
+# tests compile) 2^15 slots broke the 3D blast's mirror symmetry at 32^3 (3.8e-5 instead of
+# 1e-12; not at 24^3, not optimised), for a reason not found: float64 keeps 2^13
+_DEFAULT_BLOCK_SLOTS = {8: 2**13, 4: 2**16}
 
 
 def _blocks_of(rows: int, n_blocks: int) -> tuple[int, int]:
