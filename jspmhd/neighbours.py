@@ -937,16 +937,21 @@ def listed_counts(idx, positions, smoothing_length, box: Box, factor: float):
     x = _wrap(jnp.asarray(positions), box)
     n = x.shape[0]
     r2_own = jnp.append((factor * jnp.asarray(smoothing_length, x.dtype)) ** 2, 0.0)
-    valid = idx < n
-    safe = jnp.minimum(idx, n - 1)
+    hit = (idx < n) & _within(x[:, None], x[jnp.minimum(idx, n - 1)], r2_own[:n, None],
+                              r2_own[idx], box)
+    return jnp.sum(hit, axis=1, dtype=jnp.int32)
+
+
+def _within(xw_a, xw_b, r2_a, r2_b, box: Box):
+    """`build`'s pair criterion r^2 < max(R_a^2, R_b^2) for wrapped positions (..., ndim)
+    broadcast against each other (minimum image on periodic axes) and squared radii."""
     r2 = 0.0
-    for d in range(x.shape[1]):
-        diff = x[:, d][:, None] - x[safe, d]
+    for d in range(xw_a.shape[-1]):
+        diff = xw_a[..., d] - xw_b[..., d]
         if box.periodic[d]:
             diff = _min_image(diff, box.size[d])
         r2 = r2 + diff * diff
-    hit = valid & (r2 < jnp.maximum(r2_own[:n, None], r2_own[idx]))
-    return jnp.sum(hit, axis=1, dtype=jnp.int32)
+    return r2 < jnp.maximum(r2_a, r2_b)
 
 
 def _round_up(value: int, multiple: int) -> int:
@@ -1219,15 +1224,9 @@ def reallocate(
 def _brute_hits(factor, x, h, box):
     """(N, N) bool pair matrix of the criterion, same arithmetic as `build`."""
     xw = _wrap(x, box)
-    r2 = 0.0
-    for d in range(x.shape[1]):
-        diff = xw[:, None, d] - xw[None, :, d]
-        if box.periodic[d]:
-            diff = _min_image(diff, box.size[d])
-        r2 = r2 + diff * diff
     radius2 = (factor * h) ** 2
-    return (r2 < jnp.maximum(radius2[:, None], radius2[None, :])) & ~jnp.eye(x.shape[0],
-                                                                              dtype=bool)
+    hits = _within(xw[:, None], xw[None, :], radius2[:, None], radius2[None, :], box)
+    return hits & ~jnp.eye(x.shape[0], dtype=bool)
 
 
 def brute_force(positions, smoothing_length, box: Box, *, support: float,
