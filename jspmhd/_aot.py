@@ -1,9 +1,40 @@
 """Ahead-of-time compiled functions, cached for the session per (name, static arguments,
-argument shapes), optionally with XLA compiler options (`compiled`)."""
+argument shapes), optionally with XLA compiler options (`compiled`).
+
+A program traced here is also kept on disk, as an exported StableHLO module
+(`jax.export`), beside JAX's persistent compilation cache (``<cache dir>/jspmhd-programs``).
+A later process (a rerun, the next notebook session) then loads it instead of tracing the
+Python again, and JAX's cache supplies its executable: a rerun of the MHD blast wave spends
+~0.1 s instead of ~3 s there (three chunk programs). The loaded program is the same
+module, so the results are bitwise those of a traced one.
+
+A stored program is used only where its key proves it is the same program:
+- the key holds a hash of every source file of the jspmhd package, the versions of Python,
+  jax, jaxlib, equinox and numpy, JAX's configuration, the backend and device kind, the
+  compiler options, the argument shapes and dtypes, and the pickled static part of the
+  arguments (every setting, by value);
+- it is used only where every class and function in the static part (and the function
+  itself) is defined in jspmhd or in the libraries above. A user's own kernel, switch or
+  problem class, or a closure, is traced every time as before (its code is not in the key);
+- arrays on several devices, multi-process runs and functions that cannot be exported
+  (host callbacks) are traced every time too.
+
+``JSPMHD_PROGRAM_CACHE=0`` (or ``JSPMHD_COMPILATION_CACHE=0``, or no JAX cache directory)
+turns the store off. A function patched at run time (a test's monkeypatch) is not seen by
+the key: turn the store off there.
+"""
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import io
+import os
+import pathlib
+import pickle
+import sys
 import time
+import types
 
 import equinox as eqx
 import jax
@@ -11,6 +42,14 @@ import jax
 __all__ = ["compiled"]
 
 _CACHE: dict = {}
+# programs traced / loaded from the store in this process (for tests and benchmarks)
+counts = {"traced": 0, "loaded": 0, "stored": 0}
+
+_OFF = ("0", "off", "no", "false")
+# where the classes and functions of a stored program's static arguments may come from
+_TRUSTED = frozenset({"jspmhd", "equinox", "jax", "jaxlib", "numpy", "ml_dtypes", "builtins",
+                      "collections", "copyreg", "enum", "functools", "dataclasses", "types",
+                      "typing", "diffrax", "lineax", "optimistix"})
 
 
 def _key(name, args, compiler_options):
@@ -25,8 +64,9 @@ def _key(name, args, compiler_options):
 
 def compiled(name: str, fn, args: tuple, compiler_options: dict | None = None):
     """``fn`` compiled for ``args`` (`equinox.filter_jit`: non-array leaves are static),
-    from the session's cache or compiled now (and then cached; JAX's persistent cache, when
-    on, may supply the executable).
+    from the session's cache, else from the program store (see the module docstring), else
+    traced and compiled now (and then cached and stored; JAX's persistent cache, when on,
+    may supply the executable).
 
     Args:
         name: a name for ``fn`` in the cache key (one per distinct function).
@@ -44,6 +84,189 @@ def compiled(name: str, fn, args: tuple, compiler_options: dict | None = None):
     if found is not None:
         return found, 0.0
     start = time.perf_counter()
-    out = eqx.filter_jit(fn).lower(*args).compile(compiler_options)
+    out = _stored_or_exported(name, fn, args, compiler_options)
+    if out is None:
+        out = eqx.filter_jit(fn).lower(*args).compile(compiler_options)
+        counts["traced"] += 1
     _CACHE[key] = out
     return out, time.perf_counter() - start
+
+
+# ---------------------------------------------------------------------------------------
+# the program store
+
+
+def _store_dir() -> pathlib.Path | None:
+    if (os.environ.get("JSPMHD_PROGRAM_CACHE", "1").lower() in _OFF
+            or os.environ.get("JSPMHD_COMPILATION_CACHE", "1").lower() in _OFF):
+        return None
+    cache_dir = jax.config.jax_compilation_cache_dir
+    if not cache_dir or jax.process_count() > 1:
+        return None
+    return pathlib.Path(cache_dir) / "jspmhd-programs"
+
+
+@functools.cache
+def _fingerprint() -> bytes:
+    """What every stored program depends on besides its arguments: the package's sources,
+    the library versions, JAX's configuration and the device."""
+    import jaxlib
+    import numpy
+
+    h = hashlib.sha256()
+    package = pathlib.Path(__file__).resolve().parent
+    for path in sorted(package.rglob("*.py")):
+        h.update(str(path.relative_to(package)).encode())
+        h.update(path.read_bytes())
+    device = jax.devices()[0]
+    h.update(repr((sys.version, jax.__version__, jaxlib.__version__, eqx.__version__,
+                   numpy.__version__, device.platform, device.device_kind,
+                   sorted((k, repr(v)) for k, v in jax.config.values.items()))).encode())
+    return h.digest()
+
+
+class _Untrusted(Exception):
+    pass
+
+
+class _CheckingPickler(pickle.Pickler):
+    """Pickles by value, refusing classes and functions from outside `_TRUSTED` (their code
+    is not in the key) and closures."""
+
+    def reducer_override(self, obj):
+        if isinstance(obj, (type, types.FunctionType, types.BuiltinFunctionType)):
+            module = getattr(obj, "__module__", None) or ""
+            if module.split(".")[0] not in _TRUSTED:
+                raise _Untrusted(f"{module}.{getattr(obj, '__qualname__', obj)}")
+            if getattr(obj, "__closure__", None):
+                raise _Untrusted(f"closure {obj.__qualname__}")
+        return NotImplemented
+
+
+def _pickled(obj) -> bytes | None:
+    """``obj`` pickled by `_CheckingPickler` without the memo, so that the bytes depend on
+    the values only, not on which of them are shared objects; None where that fails."""
+    buffer = io.BytesIO()
+    pickler = _CheckingPickler(buffer, protocol=4)
+    pickler.fast = True
+    try:
+        pickler.dump(obj)
+    except Exception:  # untrusted, or not picklable: no stored program
+        return None
+    return buffer.getvalue()
+
+
+class _Slot:
+    """An output leaf's place in the stored output template: output array number ``index``."""
+
+    def __init__(self, index: int):
+        self.index = index
+
+
+def _stored_or_exported(name, fn, args, compiler_options):
+    """The compiled program from the store, or traced, exported and stored now; None where
+    the store is off or does not apply (then the caller traces as before)."""
+    store = _store_dir()
+    if store is None:
+        return None
+    try:
+        import flatbuffers  # noqa: F401  (jax.export's serialisation needs it)
+    except ImportError:
+        return None
+    dynamic, static = eqx.partition(args, eqx.is_array)
+    leaves, in_tree = jax.tree.flatten(dynamic)
+    if not all(isinstance(getattr(a, "sharding", None), (type(None),
+                                                          jax.sharding.SingleDeviceSharding))
+               for a in leaves):
+        return None
+    static_bytes = _pickled((fn, static))
+    if static_bytes is None:
+        return None
+    h = hashlib.sha256(_fingerprint())
+    h.update(static_bytes)
+    h.update(repr((name, str(in_tree), sorted((compiler_options or {}).items()),
+                   [(a.shape, str(a.dtype), bool(getattr(a, "weak_type", False)))
+                    for a in leaves])).encode())
+    path = store / f"{name}-{h.hexdigest()[:40]}.pkl"
+
+    loaded = _load(path)
+    if loaded is not None:
+        exported, template = loaded
+        counts["loaded"] += 1
+    else:
+        exported, template, data = _export(fn, static, in_tree, leaves)
+        if exported is None:
+            return None
+        counts["traced"] += 1
+        if _save(path, data, template):
+            counts["stored"] += 1
+
+    def call_exported(*flat):
+        return exported.call(*flat)
+
+    call_exported.__name__ = call_exported.__qualname__ = "jspmhd_" + name.replace("-", "_")
+    program = jax.jit(call_exported).lower(*leaves).compile(compiler_options)
+    slots, out_tree = jax.tree.flatten(template, is_leaf=lambda x: isinstance(x, _Slot))
+
+    def run(*call_args):
+        outputs = program(*jax.tree.leaves(eqx.filter(call_args, eqx.is_array)))
+        return jax.tree.unflatten(out_tree, [outputs[s.index] if isinstance(s, _Slot) else s
+                                             for s in slots])
+
+    return run
+
+
+def _export(fn, static, in_tree, leaves):
+    """(the exported program of ``fn`` on flat array arguments, as a serialised and
+    reloaded `jax.export.Exported`: what a later process loads; the output template; the
+    serialised bytes), or Nones where ``fn`` cannot be exported."""
+    from jax import export
+
+    holder = {}
+
+    def flat(*flat_leaves):
+        out = fn(*eqx.combine(jax.tree.unflatten(in_tree, flat_leaves), static))
+        out_leaves, out_tree = jax.tree.flatten(out)
+        arrays, slots = [], []
+        for leaf in out_leaves:
+            if eqx.is_array(leaf):
+                slots.append(_Slot(len(arrays)))
+                arrays.append(leaf)
+            else:
+                slots.append(leaf)
+        holder["template"] = jax.tree.unflatten(out_tree, slots)
+        return arrays
+
+    specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=getattr(a, "weak_type", False))
+             for a in leaves]
+    try:
+        data = export.export(jax.jit(flat))(*specs).serialize()
+    except Exception:  # e.g. a host callback: trace it the usual way
+        return None, None, None
+    data = bytes(data)
+    return export.deserialize(data), holder["template"], data
+
+
+def _load(path: pathlib.Path):
+    """(Exported, template) from ``path``, or None (absent, unreadable or stale)."""
+    from jax import export
+
+    try:
+        blob = pickle.loads(path.read_bytes())
+        return export.deserialize(blob["exported"]), blob["template"]
+    except Exception:  # absent, or written by something else: trace anew
+        return None
+
+
+def _save(path: pathlib.Path, data: bytes, template) -> bool:
+    blob = _pickled({"exported": data, "template": template})
+    if blob is None:
+        return False
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_suffix(f".{os.getpid()}.part")
+        partial.write_bytes(blob)
+        os.replace(partial, path)  # atomic: a concurrent reader sees all of it or nothing
+    except OSError:  # a read-only cache: run without storing
+        return False
+    return True

@@ -21,6 +21,11 @@ if (os.environ.get("JSPMHD_TEST_XLA_OPT", "0") != "default"
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
                                + " --xla_backend_optimization_level=0").strip()
 
+# The program store (`jspmhd._aot`) keys a traced program on the package's sources, not on
+# functions a test patches at run time (monkeypatch): off, so that every test traces what it
+# runs. tests/test_program_store.py turns it on in its own directories.
+os.environ.setdefault("JSPMHD_PROGRAM_CACHE", "0")
+
 import jspmhd  # noqa: E402
 
 SHARED_REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference"
