@@ -113,7 +113,7 @@ from .eos import IdealGas, Isothermal  # noqa: E402
 from .equations import Derivatives, check_particles, derivatives, ensure_neighbours  # noqa: E402
 from .integrate import Leapfrog, PredictorCorrector  # noqa: E402
 from .kernels import CubicSpline, QuinticSpline, WendlandC4  # noqa: E402
-from .setup import lattice, make_particles  # noqa: E402
+from .setup import Headroom, lattice, make_particles  # noqa: E402
 from .simulation import SimulationResult, resume, run, simulate  # noqa: E402
 
 __version__ = "0.1.0"
@@ -147,6 +147,7 @@ __all__ = [
     "Config",
     "CubicSpline",
     "Derivatives",
+    "Headroom",
     "Leapfrog",
     "PredictorCorrector",
     "SimulationResult",

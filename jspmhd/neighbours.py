@@ -995,7 +995,8 @@ def _wide_counts(cells_per_axis, coarse_cells_per_axis, positions, h, box, facto
 
 
 def _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier, minimum=None,
-                    quantile=None, coarse_cells_per_axis=None, counts=None):
+                    quantile=None, coarse_cells_per_axis=None, counts=None,
+                    occupancy_multiplier=None, tail_multiplier=1.0):
     """Count the cell and stencil occupancies and the neighbours exactly on this grid (host
     side, numpy): the capacity with those counts times ``multiplier`` (and at least the
     capacities of ``minimum``, if given); with ``quantile`` the rows are as wide as that
@@ -1003,7 +1004,9 @@ def _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier
     ``coarse_cells_per_axis`` a two-grid capacity (`NeighbourCapacity`): the neighbours are
     counted on the coarse grid, the wide particles (at least N/32 rows) and the coarse
     stencils sized too. Given ``counts`` (N,) (the neighbour counts at these radii), only
-    the occupancies are counted."""
+    the occupancies are counted. ``occupancy_multiplier`` (default ``multiplier``) sizes
+    the cell and stencil capacities instead, and the tail rows are ``tail_multiplier``
+    times as wide as the counts need."""
     x = jnp.asarray(positions)
     h = jnp.asarray(h, dtype=x.dtype)
     probe = NeighbourCapacity(1, 1, cells_per_axis, support, skin)
@@ -1030,8 +1033,10 @@ def _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier
                                                  probe.radius_factor, pairs=counts is None)
     counts = counted if counts is None else np.asarray(counts, dtype=np.int64)
     k, rows, width = _main_width(counts, multiplier, quantile, n)
-    c = math.ceil(multiplier * occ)
-    t = math.ceil(multiplier * stencil_occ)
+    width = _round_up(math.ceil(tail_multiplier * width), 4) if rows > 0 else width
+    occupancy_multiplier = multiplier if occupancy_multiplier is None else occupancy_multiplier
+    c = math.ceil(occupancy_multiplier * occ)
+    t = math.ceil(occupancy_multiplier * stencil_occ)
     if minimum is not None:
         if rows == 0 and minimum.tail_rows > 0:  # keep the tail layout once chosen
             rows, width = minimum.tail_rows, max(k - minimum.max_neighbours, 4)
@@ -1066,6 +1071,8 @@ def size(
     quantile: float | None = 0.95,
     fine_quantile: float | None = 0.9,
     neighbour_counts=None,
+    occupancy_multiplier: float | None = None,
+    tail_multiplier: float = 1.0,
 ) -> NeighbourCapacity:
     """The `NeighbourCapacity` of a neighbour list for these particles (host side, numpy;
     nothing is compiled). `allocate` is this and `build`.
@@ -1103,6 +1110,9 @@ def size(
             grids (0.9); None: always one grid.
         neighbour_counts: the neighbour counts (N,) at these radii, where they are known
             already (`listed_counts` on a wider list); None: counted here.
+        occupancy_multiplier: headroom factor on the cell and stencil occupancies only
+            (default ``capacity_multiplier``): a flow that compresses needs more there.
+        tail_multiplier: factor on the width of the tail rows (1).
 
     Returns:
         The `NeighbourCapacity` (what a static config stores).
@@ -1116,6 +1126,9 @@ def size(
         )
     if capacity_multiplier < 1.0 or cell_margin < 1.0:
         raise ValueError("neighbours: capacity_multiplier and cell_margin must be >= 1")
+    if (occupancy_multiplier is not None and occupancy_multiplier < 1.0) or tail_multiplier < 1.0:
+        raise ValueError("neighbours: occupancy_multiplier and tail_multiplier must be >= 1")
+    extra = dict(occupancy_multiplier=occupancy_multiplier, tail_multiplier=tail_multiplier)
     radius = float(support) * (1.0 + float(skin)) * float(np.max(h))
     width = max(radius * cell_margin, float(min_cell_width or 0.0))
     nc = _grid(box, width, x.shape[0], max_cells)
@@ -1123,9 +1136,9 @@ def size(
     if fine is not None:
         return _sized_capacity(fine, x, h, box, support, skin, capacity_multiplier,
                                quantile=quantile, coarse_cells_per_axis=nc,
-                               counts=neighbour_counts)
+                               counts=neighbour_counts, **extra)
     return _sized_capacity(nc, x, h, box, support, skin, capacity_multiplier,
-                           quantile=quantile, counts=neighbour_counts)
+                           quantile=quantile, counts=neighbour_counts, **extra)
 
 
 # the fine grid of two grids: cells this much wider than the fine_quantile search radius

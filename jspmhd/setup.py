@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,7 +14,29 @@ from ._config import Config
 from ._state import Box, Particles
 from .density import density_on_list, unconverged
 
-__all__ = ["lattice", "make_particles", "solve_density"]
+__all__ = ["Headroom", "lattice", "make_particles", "solve_density"]
+
+
+class Headroom(NamedTuple):
+    """How far the run may take the neighbour statistics from the initial state before its
+    list must be re-allocated (one recompile each time), for `make_particles`.
+
+    Attributes:
+        h_growth: the cells are this many times the largest search radius wide (1.25), so
+            that h may grow that much (a rarefying flow) on the same grid.
+        occupancy: cell and stencil capacities, this many times the occupancies counted
+            now (1.5; a compressing flow needs more).
+        tail: the tail rows (the few crowded particles) are this many times as wide as the
+            counts now need (1).
+
+    A problem whose flow is known to rarefy or compress (Orszag-Tang, the blast wave) sets
+    its own, so that its default run compiles one step program instead of two or three; a
+    run that outgrows them re-allocates as before.
+    """
+
+    h_growth: float = 1.25
+    occupancy: float = 1.5
+    tail: float = 1.0
 
 
 def lattice(box: Box, n_per_axis, *, offset: float = 0.5) -> np.ndarray:
@@ -68,13 +92,15 @@ def _density_pass(capacity, x, m, h, config: Config):
     return fn(*args)
 
 
-def solve_density(x, m, h, config: Config):
+def solve_density(x, m, h, config: Config, headroom: Headroom | None = None):
     """Solve h and rho for positions x (N, ndim), masses m (N,), initial guess h (N,).
 
     Host-side loop: re-sizes the neighbour buffers until the solve converges inside them.
 
-    Returns: (h, rho, omega, capacity) with the neighbour capacity sized for the result.
+    Returns: (h, rho, omega, capacity) with the neighbour capacity sized for the result,
+    with ``headroom`` (default `Headroom()`).
     """
+    headroom = Headroom() if headroom is None else headroom
     x, m, h = np.asarray(x), np.asarray(m), np.asarray(h)
     kernel, box = config.kernel, config.box
     cfg = config.replace(neighbours=None)
@@ -99,11 +125,12 @@ def solve_density(x, m, h, config: Config):
     if bool(failed):
         raise RuntimeError("density: the smoothing length did not converge in the setup "
                            f"(last relative change {float(info[1]):.2e})")
-    # headroom for an evolving flow: cells 25% wider than the search radius (h may grow
-    # that much before the grid must be rebuilt) and 1.5x the counted neighbours
+    # headroom for an evolving flow (by default cells 25% wider than the search radius: h
+    # may grow that much before the grid must be rebuilt; 1.5x the counted neighbours)
     # (the neighbour counts from the pass: counting them again on the host took 0.1 s in
     # 2D and 1.4 s for the 3D blast wave, with a compiled count)
-    capacity = _nb.size(x, h, box, support=kernel.support, cell_margin=1.25,
+    capacity = _nb.size(x, h, box, support=kernel.support, cell_margin=headroom.h_growth,
+                        occupancy_multiplier=headroom.occupancy, tail_multiplier=headroom.tail,
                         neighbour_counts=np.asarray(counts) if bool(covered) else None)
     return dens.h, dens.rho, dens.omega, capacity
 
@@ -119,6 +146,7 @@ def make_particles(
     P=None,
     h=None,
     fixed=None,
+    headroom: Headroom | None = None,
 ) -> tuple[Particles, Config]:
     """Particles from primitive variables, with h and rho solved consistently.
 
@@ -130,6 +158,8 @@ def make_particles(
         u or P: specific internal energy, or pressure (converted at the solved density).
         h: initial guess of the smoothing length (N,); default from the mean density.
         fixed: boundary-particle mask (N,).
+        headroom: how far the flow may take h and the cell occupancies before the
+            neighbour list is re-allocated (`Headroom`; default `Headroom()`).
 
     Returns: (particles, config with ``neighbours`` sized for them).
     """
@@ -147,7 +177,7 @@ def make_particles(
         h = float(config.hfact) * (m / mean_rho) ** (1.0 / ndim)
     if (u is None) == (P is None):
         raise ValueError("make_particles: give exactly one of u and P")
-    h, rho, _, capacity = solve_density(x, m, np.asarray(h, float), config)
+    h, rho, _, capacity = solve_density(x, m, np.asarray(h, float), config, headroom)
     u = None if u is None else np.broadcast_to(np.asarray(u, dtype=float), (n,))
     P = None if P is None else np.broadcast_to(np.asarray(P, dtype=float), (n,))
     fixed = np.zeros((n,), bool) if fixed is None else np.asarray(fixed, bool)

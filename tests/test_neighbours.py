@@ -479,3 +479,25 @@ def test_two_grids_flag_every_buffer(monkeypatch):
     widths = 1.0 / np.asarray(cap.coarse_cells_per_axis)
     grown = h * 1.01 * widths.min() / (cap.radius_factor * h.max())
     assert bool(nb.build(cap, x, grown, box).overflow)
+
+
+def test_sizing_headroom_for_occupancies_and_tail_rows():
+    """`size`'s occupancy_multiplier sizes the cell and stencil capacities (not the rows),
+    its tail_multiplier the tail rows' width: against the occupancies counted exactly."""
+    rng = np.random.default_rng(3)
+    box = Box([0.0, 0.0], [1.0, 1.0], periodic=True)
+    x = rng.uniform(0.0, 1.0, (3000, 2))
+    h = np.full(3000, 0.02) * rng.uniform(0.8, 1.6, 3000)  # a spread of counts: tail rows
+    base = nb.size(x, h, box, support=2.0)
+    grown = nb.size(x, h, box, support=2.0, occupancy_multiplier=3.0, tail_multiplier=2.0)
+    assert base.tail_rows > 0 and grown.cells_per_axis == base.cells_per_axis
+    occupancy, stencil_occupancy, _ = nb._host_counts(base.cells_per_axis, x, h, box,
+                                                      base.radius_factor, pairs=False)
+    assert grown.cell_capacity >= 3.0 * occupancy > base.cell_capacity
+    assert grown.stencil_capacity >= min(3.0 * stencil_occupancy,
+                                         grown.stencil_cells * grown.cell_capacity)
+    assert grown.stencil_capacity > base.stencil_capacity
+    assert grown.tail_neighbours >= 2 * base.tail_neighbours
+    assert (grown.max_neighbours, grown.tail_rows) == (base.max_neighbours, base.tail_rows)
+    with pytest.raises(ValueError, match="occupancy_multiplier"):
+        nb.size(x, h, box, support=2.0, occupancy_multiplier=0.5)

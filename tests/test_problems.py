@@ -244,16 +244,18 @@ def test_blast_wave_defaults_follow_ndim(monkeypatch):
     module = importlib.import_module("jspmhd.problems.blast_wave")  # (the module, which
     # jspmhd.problems.blast_wave, the function, shadows as an attribute)
 
-    def lattice_only(config, x, m, B, P):
-        return dict(n=len(x), hot=int(np.sum(P > 10.0)), ndim=x.shape[1]), None
+    def lattice_only(config, x, m, B, P, headroom):
+        return dict(n=len(x), hot=int(np.sum(P > 10.0)), ndim=x.shape[1],
+                    headroom=headroom), None
 
     monkeypatch.setattr(module, "make_particles", lattice_only)
     flat = module.blast_wave()[0]
     assert flat["ndim"] == 2 and flat["n"] == 100**2
+    assert flat["headroom"] == module.HEADROOM_2D
     assert abs(flat["hot"] - np.pi * 0.05**2 * 100**2) < 10
     cube = module.blast_wave(ndim=3)[0]
     assert cube == module.blast_wave_3d()[0]
-    assert cube["ndim"] == 3 and cube["n"] == 48**3
+    assert cube["ndim"] == 3 and cube["n"] == 48**3 and cube["headroom"] is None
     assert abs(cube["hot"] - 4 / 3 * np.pi * 0.1**3 * 48**3) < 30
     with pytest.raises(ValueError, match="resolution: must be a positive integer"):
         module.blast_wave(50.5)
@@ -363,3 +365,33 @@ def test_blast_wave_viscosity_default_and_override():
     assert isinstance(cfg.viscosity, jspmhd.switches.MorrisMonaghan)
     _, cfg = shock_tube(resolution=50)
     assert isinstance(cfg.viscosity, jspmhd.switches.MorrisMonaghan)
+
+
+def test_make_particles_headroom_sizes_the_cells_for_h_growth():
+    box = jspmhd.Box([0.0, 0.0], [1.0, 1.0], periodic=True)
+    config = jspmhd.Config(box=box)
+    x = jspmhd.lattice(box, 24)
+    sizes = {}
+    for growth in (1.25, 2.0):
+        p, c = jspmhd.make_particles(config, x, 1.0 / x.shape[0], P=1.0,
+                                     headroom=jspmhd.Headroom(h_growth=growth))
+        cap = c.neighbours
+        radius = cap.radius_factor * float(np.max(p.h))
+        assert 1.0 / cap.cells_per_axis[0] >= growth * radius
+        sizes[growth] = cap.cells_per_axis[0]
+    assert sizes[2.0] < sizes[1.25]
+
+
+def test_orszag_tang_headroom_runs_without_reallocation():
+    """Reduced (32^2) form of the default run's figure: with the problem's `HEADROOM` the run
+    to t_end compiles one step program (no re-allocation); with the general default the
+    list re-allocates (so that the check can fail)."""
+    from jspmhd.problems.orszag_tang import HEADROOM, orszag_tang
+
+    events = {}
+    for name, headroom in (("problem", HEADROOM), ("general", None)):
+        p, c = orszag_tang(32, headroom=headroom)
+        logs = []
+        jspmhd.run(p, c, 0.5, output_every=0.5, progress=False, log=logs.append)
+        events[name] = [line for line in logs if "re-allocated" in line]
+    assert events["problem"] == [] and len(events["general"]) >= 1, events

@@ -60,12 +60,14 @@ class ProblemSpec:
 
     @property
     def parameters(self) -> dict[str, object]:
-        """Keyword parameters of ``setup`` with their defaults."""
+        """Keyword parameters of ``setup`` with their defaults (the problem's physical and
+        resolution parameters: ``--set`` on the command line; not ``headroom``, the
+        neighbour list's sizing, an API-only argument)."""
         sig = inspect.signature(self.setup)
         return {
             k: p.default
             for k, p in sig.parameters.items()
-            if p.default is not inspect.Parameter.empty
+            if p.default is not inspect.Parameter.empty and k != "headroom"
         }
 
 

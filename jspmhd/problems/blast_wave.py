@@ -6,11 +6,17 @@ import numpy as np
 
 from .._config import Config
 from .._state import Box
-from ..setup import lattice, make_particles
+from ..setup import Headroom, lattice, make_particles
 from ..switches import CullenDehnen
 from ._registry import default_config, register_problem
 
 __all__ = ["blast_wave", "blast_wave_3d"]
+
+# the 2D blast's hot centre rarefies: its h grows ~4x by t = 0.02 (the default run
+# re-allocated at steps 12 and 58 and ended on 9^2 cells of up to 248 particles, tail rows
+# 22 wide, from 32^2 cells). Sized for that from the start, it compiles one step program
+# instead of three (compile 17-21 -> 5-6 s); its first steps test more candidates
+HEADROOM_2D = Headroom(h_growth=4.2, occupancy=2.0, tail=3.0)
 
 
 @register_problem(
@@ -33,6 +39,7 @@ def blast_wave(
     smoothing: float = 0.0,
     ndim: int = 2,
     config: Config | None = None,
+    headroom: Headroom | None = None,
     **config_changes,
 ):
     """Blast wave: rho = 1, P = ``p_in`` for r < ``radius`` and ``p_out`` outside, v = 0,
@@ -54,7 +61,9 @@ def blast_wave(
             puts the density peak 0.70% / -0.73% from the grid solution's radius along /
             across the field, closest pair 0.29 h, total-energy error 2.5e-3, against
             +2.93% / +3.08%, 0.23 h and 3.2e-3 with the Morris & Monaghan switch);
-            **config_changes: passed to ``Config.replace``.
+        headroom: the neighbour list's room for the flow (`jspmhd.Headroom`; None: in 2D
+            ``HEADROOM_2D``, sized for the default problem, in 3D the general default).
+        **config_changes: passed to ``Config.replace``.
 
     Returns: (particles, config).
     """
@@ -82,7 +91,9 @@ def blast_wave(
     m = np.full(n, rho0 / n)
     B = np.zeros((n, 3))
     B[:, 0] = B0
-    return make_particles(config, x, m, B=B, P=P)
+    if headroom is None and ndim == 2:
+        headroom = HEADROOM_2D
+    return make_particles(config, x, m, B=B, P=P, headroom=headroom)
 
 
 @register_problem(

@@ -6,10 +6,16 @@ import numpy as np
 
 from .._config import Config
 from .._state import Box
-from ..setup import lattice, make_particles
+from ..setup import Headroom, lattice, make_particles
 from ._registry import default_config, register_problem
 
 __all__ = ["orszag_tang"]
+
+# the flow rarefies to rho = 0.095 and compresses to 0.46 from 0.22 by t = 0.5: h grows by up
+# to ~1.5x and the cell occupancies by ~2.1x. Sized for that, the default run compiles one
+# step program instead of two (the list re-allocated at step 44 and regridded 41^2 -> 25^2
+# cells): 4 s less of a 33 s first run, no slower per step (measured side by side)
+HEADROOM = Headroom(h_growth=2.2, occupancy=2.2)
 
 
 @register_problem(
@@ -18,7 +24,8 @@ __all__ = ["orszag_tang"]
     t_end=0.5,
     ndim=2,
 )
-def orszag_tang(resolution: int = 128, *, config: Config | None = None, **config_changes):
+def orszag_tang(resolution: int = 128, *, config: Config | None = None,
+                headroom: Headroom | None = HEADROOM, **config_changes):
     """Orszag-Tang: rho = 25/(36 pi), P = 5/(12 pi), gamma = 5/3,
     v = (-sin 2 pi y, sin 2 pi x), B = (-sin 2 pi y, sin 4 pi x)/sqrt(4 pi) on a
     ``resolution``^2 lattice in the periodic unit box.
@@ -26,6 +33,8 @@ def orszag_tang(resolution: int = 128, *, config: Config | None = None, **config
     Args:
         resolution: particles per side (128).
         config: base `Config` (default: `MHD_DEFAULTS` on the seed defaults, gamma = 5/3).
+        headroom: the neighbour list's room for the flow (`jspmhd.Headroom`; default
+            ``HEADROOM``, sized for this flow; None: the general default).
         **config_changes: passed to ``Config.replace``.
 
     Returns: (particles, config).
@@ -40,4 +49,4 @@ def orszag_tang(resolution: int = 128, *, config: Config | None = None, **config
     B = np.stack(
         [-np.sin(2 * np.pi * x[:, 1]), np.sin(4 * np.pi * x[:, 0]), np.zeros(n)], -1
     ) / np.sqrt(4 * np.pi)
-    return make_particles(config, x, m, v=v, B=B, P=p0)
+    return make_particles(config, x, m, v=v, B=B, P=p0, headroom=headroom)
