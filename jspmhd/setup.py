@@ -28,6 +28,8 @@ class Headroom(NamedTuple):
             now (1.5; a compressing flow needs more).
         tail: the tail rows (the few crowded particles) are this many times as wide as the
             counts now need (1).
+        skin: the list's skin (its radius over the kernel support, minus 1), so that h may
+            grow that much in one step (None: `jspmhd.neighbours.DEFAULT_SKIN`, 0.03).
 
     A problem whose flow is known to rarefy or compress (Orszag-Tang, the blast wave) sets
     its own, so that its default run compiles one step program instead of two or three; a
@@ -37,6 +39,7 @@ class Headroom(NamedTuple):
     h_growth: float = 1.25
     occupancy: float = 1.5
     tail: float = 1.0
+    skin: float | None = None
 
 
 def lattice(box: Box, n_per_axis, *, offset: float = 0.5) -> np.ndarray:
@@ -131,6 +134,7 @@ def solve_density(x, m, h, config: Config, headroom: Headroom | None = None):
     # 2D and 1.4 s for the 3D blast wave, with a compiled count)
     capacity = _nb.size(x, h, box, support=kernel.support, cell_margin=headroom.h_growth,
                         occupancy_multiplier=headroom.occupancy, tail_multiplier=headroom.tail,
+                        skin=_nb.DEFAULT_SKIN if headroom.skin is None else headroom.skin,
                         neighbour_counts=np.asarray(counts) if bool(covered) else None)
     return dens.h, dens.rho, dens.omega, capacity
 

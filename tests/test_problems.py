@@ -395,3 +395,19 @@ def test_orszag_tang_headroom_runs_without_reallocation():
         jspmhd.run(p, c, 0.5, output_every=0.5, progress=False, log=logs.append)
         events[name] = [line for line in logs if "re-allocated" in line]
     assert events["problem"] == [] and len(events["general"]) >= 1, events
+
+
+def test_shock_tube_headroom_skin_covers_the_first_steps():
+    """A tube from a jump at rest: with ``TUBE_HEADROOM``'s skin the Sod run does not
+    re-allocate in its first steps (where h changes fastest); with the general 3% skin its
+    list overflows in step 1."""
+    from jspmhd.problems.shock_tube import TUBE_HEADROOM
+
+    events = {}
+    for name, headroom in (("tube", TUBE_HEADROOM), ("general", None)):
+        p, c = shock_tube(headroom=headroom)
+        assert c.neighbours.skin == (0.06 if headroom else 0.03)
+        logs = []
+        jspmhd.run(p, c, 0.02, output_every=0.02, progress=False, log=logs.append)
+        events[name] = [line for line in logs if "re-allocated" in line]
+    assert events["tube"] == [] and len(events["general"]) >= 1, events

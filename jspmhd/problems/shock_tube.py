@@ -36,7 +36,7 @@ import numpy as np
 
 from .._config import Config
 from .._state import Box
-from ..setup import make_particles
+from ..setup import Headroom, make_particles
 from ..switches import Constant
 from ._registry import MHD_DEFAULTS, register_problem
 
@@ -59,6 +59,11 @@ STATE_KEYS = ("rho", "P", "vx", "vy", "vz", "Bx", "By", "Bz")
 #: L1 error of every component (vy, vz, By, Bz about 2x); on Brio-Wu it is within 2% of
 #: alpha_B = 1 with the shear speed (the `brio_wu` setting, kept) and below ndspmhd's figures.
 SHOCK_TUBE_RESISTIVITY = {"resistivity": Constant(1.0), "resistivity_signal": "velocity"}
+
+# a tube starts from a jump at rest: in its first step h changes by up to 6% there. With the
+# general skin (3%) the list of the default (Sod) run re-allocated in step 1, one compile
+# more (whole run 9.9 s)
+TUBE_HEADROOM = Headroom(skin=0.06)
 
 
 def parse_state(state, name: str = "state") -> dict[str, float]:
@@ -184,6 +189,7 @@ def shock_tube(
     inflow_time: float = 0.0,
     normalise_mass: bool = True,
     config: Config | None = None,
+    headroom: Headroom | None = TUBE_HEADROOM,
     **config_changes,
 ):
     """A 1D MHD Riemann problem with equal-mass particles.
@@ -209,6 +215,8 @@ def shock_tube(
         config: base `Config` (default: ``MHD_DEFAULTS`` with the resistivity
             ``SHOCK_TUBE_RESISTIVITY``, fixed alpha_B = 1 and v_sig,B = |v_a - v_b|); its box is
             replaced.
+        headroom: the neighbour list's room for the flow (`jspmhd.Headroom`; default
+            ``TUBE_HEADROOM``; None: the general default).
         **config_changes: passed to ``Config.replace`` (e.g. ``energy_variable="thermal"``).
 
     Returns: (particles, config); ``particles.fixed`` marks the boundary layers.
@@ -267,4 +275,5 @@ def shock_tube(
     if normalise_mass:
         factor = lattice_density_factor(probe.kernel, hfact)
         m, h0 = m / factor, h0 / factor
-    return make_particles(config, x[:, None], m, v=v, B=B, P=q["P"], h=h0, fixed=fixed)
+    return make_particles(config, x[:, None], m, v=v, B=B, P=q["P"], h=h0, fixed=fixed,
+                          headroom=headroom)
