@@ -190,22 +190,22 @@ def _stored_or_exported(name, fn, args, compiler_options):
     path = store / f"{name}-{h.hexdigest()[:40]}.pkl"
 
     loaded = _load(path)
+    program = None
     if loaded is not None:
         exported, template = loaded
-        counts["loaded"] += 1
-    else:
+        try:
+            program = _compile_exported(name, exported, leaves, compiler_options)
+            counts["loaded"] += 1
+        except Exception:  # a stored program that does not fit (a damaged file): trace anew
+            program = None
+    if program is None:
         exported, template, data = _export(fn, static, in_tree, leaves)
         if exported is None:
             return None
         counts["traced"] += 1
         if _save(path, data, template):
             counts["stored"] += 1
-
-    def call_exported(*flat):
-        return exported.call(*flat)
-
-    call_exported.__name__ = call_exported.__qualname__ = "jspmhd_" + name.replace("-", "_")
-    program = jax.jit(call_exported).lower(*leaves).compile(compiler_options)
+        program = _compile_exported(name, exported, leaves, compiler_options)
     slots, out_tree = jax.tree.flatten(template, is_leaf=lambda x: isinstance(x, _Slot))
 
     def run(*call_args):
@@ -214,6 +214,17 @@ def _stored_or_exported(name, fn, args, compiler_options):
                                              for s in slots])
 
     return run
+
+
+def _compile_exported(name, exported, leaves, compiler_options):
+    """The executable of the exported program for these flat arguments (from JAX's cache
+    where it holds it)."""
+
+    def call_exported(*flat):
+        return exported.call(*flat)
+
+    call_exported.__name__ = call_exported.__qualname__ = "jspmhd_" + name.replace("-", "_")
+    return jax.jit(call_exported).lower(*leaves).compile(compiler_options)
 
 
 def _export(fn, static, in_tree, leaves):

@@ -103,6 +103,25 @@ def test_a_damaged_store_file_is_traced_again_and_rewritten(store):
     assert _aot.counts["loaded"] == 1
 
 
+def test_a_stored_program_that_does_not_fit_is_traced_again(store):
+    """A file under a key whose program takes other shapes (as a damaged or foreign file
+    could): the compile of the loaded program fails, and the function is traced instead."""
+    small, large = _density_args(CubicSpline(), n=32), _density_args(CubicSpline(), n=64)
+    _compile(large)
+    (large_file,) = store.glob("*.pkl")
+    _aot._CACHE.clear()
+    _compile(small)
+    small_file = next(f for f in store.glob("*.pkl") if f != large_file)
+    small_file.write_bytes(large_file.read_bytes())
+    _aot._CACHE.clear()
+    counts = dict(_aot.counts)
+    value = _compile(small)
+    assert _aot.counts["traced"] == counts["traced"] + 1
+    assert _aot.counts["loaded"] == counts["loaded"]
+    assert np.array_equal(np.asarray(value), np.asarray(
+        jax.jit(density.density_sum, static_argnums=(0, 1))(*small)))
+
+
 def test_the_store_follows_the_cache_switches(monkeypatch):
     monkeypatch.setenv("JSPMHD_PROGRAM_CACHE", "1")
     monkeypatch.delenv("JSPMHD_COMPILATION_CACHE", raising=False)
