@@ -139,7 +139,10 @@ def test_blast_wave_3d_validation(resolution, tmp_path):
     particle tests ~27 x 500 candidates: the build used to ask for 51 GB at 64^3 (26 GB at
     48^3, `blast_wave_3d`'s default size) and ran out of memory; its distance test now runs
     in blocks of rows (48^3 past the re-allocation: 2 GB resident, ~7 s per step), so 64^3
-    fits but takes of the order of half an hour here (not re-run since).
+    fits. Run once at 64^3 (8 min here, 81 steps): symmetry 3.4e-13, speed ratio 1.15,
+    density 2.630 / 2.085, roundness 0.997, but the total-energy error is 1.04e-3, above this
+    test's bound, so 64^3 fails. Its error grows smoothly through the run (2.6e-5 at
+    t = 0.0067, 5.7e-4 at 0.0136), not in a jump; why it is 4.5x the 32^3 one is not known.
     """
     p, q, diag = _blast_optimised(resolution, 0.02, 0.1, tmp_path)
     for name, errs in _symmetry_errors(p, q, resolution).items():
