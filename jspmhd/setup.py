@@ -29,17 +29,22 @@ class Headroom(NamedTuple):
         tail: the tail rows (the few crowded particles) are this many times as wide as the
             counts now need (1).
         skin: the list's skin (its radius over the kernel support, minus 1), so that h may
-            grow that much in one step (None: `jspmhd.neighbours.DEFAULT_SKIN`, 0.03).
+            grow that much in one step (`jspmhd.neighbours.DEFAULT_SKIN`, 0.03).
 
-    A problem whose flow is known to rarefy or compress (Orszag-Tang, the blast wave) sets
-    its own, so that its default run compiles one step program instead of two or three; a
-    run that outgrows them re-allocates as before.
+    A problem whose flow is known to rarefy or compress (Orszag-Tang, the blast wave, the
+    shock tubes) sets its own (its ``headroom=None``), so that its default run compiles one
+    step program instead of two or three; ``headroom=Headroom()`` gives such a problem the
+    general default. A run that outgrows them re-allocates as before.
     """
 
     h_growth: float = 1.25
     occupancy: float = 1.5
     tail: float = 1.0
-    skin: float | None = None
+    skin: float = _nb.DEFAULT_SKIN
+
+
+#: The general default: what a problem that does not set its own gets.
+DEFAULT_HEADROOM = Headroom()
 
 
 def lattice(box: Box, n_per_axis, *, offset: float = 0.5) -> np.ndarray:
@@ -95,15 +100,14 @@ def _density_pass(capacity, x, m, h, config: Config):
     return fn(*args)
 
 
-def solve_density(x, m, h, config: Config, headroom: Headroom | None = None):
+def solve_density(x, m, h, config: Config, headroom: Headroom = DEFAULT_HEADROOM):
     """Solve h and rho for positions x (N, ndim), masses m (N,), initial guess h (N,).
 
     Host-side loop: re-sizes the neighbour buffers until the solve converges inside them.
 
     Returns: (h, rho, omega, capacity) with the neighbour capacity sized for the result,
-    with ``headroom`` (default `Headroom()`).
+    with ``headroom``.
     """
-    headroom = Headroom() if headroom is None else headroom
     x, m, h = np.asarray(x), np.asarray(m), np.asarray(h)
     kernel, box = config.kernel, config.box
     cfg = config.replace(neighbours=None)
@@ -134,7 +138,7 @@ def solve_density(x, m, h, config: Config, headroom: Headroom | None = None):
     # 2D and 1.4 s for the 3D blast wave, with a compiled count)
     capacity = _nb.size(x, h, box, support=kernel.support, cell_margin=headroom.h_growth,
                         occupancy_multiplier=headroom.occupancy, tail_multiplier=headroom.tail,
-                        skin=_nb.DEFAULT_SKIN if headroom.skin is None else headroom.skin,
+                        skin=headroom.skin,
                         neighbour_counts=np.asarray(counts) if bool(covered) else None)
     return dens.h, dens.rho, dens.omega, capacity
 
@@ -150,7 +154,7 @@ def make_particles(
     P=None,
     h=None,
     fixed=None,
-    headroom: Headroom | None = None,
+    headroom: Headroom = DEFAULT_HEADROOM,
 ) -> tuple[Particles, Config]:
     """Particles from primitive variables, with h and rho solved consistently.
 
@@ -163,7 +167,7 @@ def make_particles(
         h: initial guess of the smoothing length (N,); default from the mean density.
         fixed: boundary-particle mask (N,).
         headroom: how far the flow may take h and the cell occupancies before the
-            neighbour list is re-allocated (`Headroom`; default `Headroom()`).
+            neighbour list is re-allocated (`Headroom`; the general default).
 
     Returns: (particles, config with ``neighbours`` sized for them).
     """

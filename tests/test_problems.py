@@ -255,7 +255,7 @@ def test_blast_wave_defaults_follow_ndim(monkeypatch):
     assert abs(flat["hot"] - np.pi * 0.05**2 * 100**2) < 10
     cube = module.blast_wave(ndim=3)[0]
     assert cube == module.blast_wave_3d()[0]
-    assert cube["ndim"] == 3 and cube["n"] == 48**3 and cube["headroom"] is None
+    assert cube["ndim"] == 3 and cube["n"] == 48**3 and cube["headroom"] == jspmhd.Headroom()
     assert abs(cube["hot"] - 4 / 3 * np.pi * 0.1**3 * 48**3) < 30
     with pytest.raises(ValueError, match="resolution: must be a positive integer"):
         module.blast_wave(50.5)
@@ -389,7 +389,7 @@ def test_orszag_tang_headroom_runs_without_reallocation():
     from jspmhd.problems.orszag_tang import HEADROOM, orszag_tang
 
     events = {}
-    for name, headroom in (("problem", HEADROOM), ("general", None)):
+    for name, headroom in (("problem", HEADROOM), ("general", jspmhd.Headroom())):
         p, c = orszag_tang(32, headroom=headroom)
         logs = []
         jspmhd.run(p, c, 0.5, output_every=0.5, progress=False, log=logs.append)
@@ -404,9 +404,9 @@ def test_shock_tube_headroom_skin_covers_the_first_steps():
     from jspmhd.problems.shock_tube import TUBE_HEADROOM
 
     events = {}
-    for name, headroom in (("tube", TUBE_HEADROOM), ("general", None)):
+    for name, headroom in (("tube", TUBE_HEADROOM), ("general", jspmhd.Headroom())):
         p, c = shock_tube(headroom=headroom)
-        assert c.neighbours.skin == (0.06 if headroom else 0.03)
+        assert c.neighbours.skin == (0.06 if name == "tube" else 0.03)
         logs = []
         jspmhd.run(p, c, 0.02, output_every=0.02, progress=False, log=logs.append)
         events[name] = [line for line in logs if "re-allocated" in line]

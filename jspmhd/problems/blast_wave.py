@@ -62,7 +62,7 @@ def blast_wave(
             across the field, closest pair 0.29 h, total-energy error 2.5e-3, against
             +2.93% / +3.08%, 0.23 h and 3.2e-3 with the Morris & Monaghan switch);
         headroom: the neighbour list's room for the flow (`jspmhd.Headroom`; None: in 2D
-            ``HEADROOM_2D``, sized for the default problem, in 3D the general default).
+            ``HEADROOM_2D``, sized for the default problem, in 3D the general `Headroom()`).
         **config_changes: passed to ``Config.replace``.
 
     Returns: (particles, config).
@@ -91,8 +91,8 @@ def blast_wave(
     m = np.full(n, rho0 / n)
     B = np.zeros((n, 3))
     B[:, 0] = B0
-    if headroom is None and ndim == 2:
-        headroom = HEADROOM_2D
+    if headroom is None:
+        headroom = HEADROOM_2D if ndim == 2 else Headroom()
     return make_particles(config, x, m, B=B, P=P, headroom=headroom)
 
 

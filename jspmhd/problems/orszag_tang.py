@@ -25,7 +25,7 @@ HEADROOM = Headroom(h_growth=2.2, occupancy=2.2)
     ndim=2,
 )
 def orszag_tang(resolution: int = 128, *, config: Config | None = None,
-                headroom: Headroom | None = HEADROOM, **config_changes):
+                headroom: Headroom | None = None, **config_changes):
     """Orszag-Tang: rho = 25/(36 pi), P = 5/(12 pi), gamma = 5/3,
     v = (-sin 2 pi y, sin 2 pi x), B = (-sin 2 pi y, sin 4 pi x)/sqrt(4 pi) on a
     ``resolution``^2 lattice in the periodic unit box.
@@ -33,8 +33,8 @@ def orszag_tang(resolution: int = 128, *, config: Config | None = None,
     Args:
         resolution: particles per side (128).
         config: base `Config` (default: `MHD_DEFAULTS` on the seed defaults, gamma = 5/3).
-        headroom: the neighbour list's room for the flow (`jspmhd.Headroom`; default
-            ``HEADROOM``, sized for this flow; None: the general default).
+        headroom: the neighbour list's room for the flow (`jspmhd.Headroom`; None:
+            ``HEADROOM``, sized for this flow).
         **config_changes: passed to ``Config.replace``.
 
     Returns: (particles, config).
@@ -49,4 +49,5 @@ def orszag_tang(resolution: int = 128, *, config: Config | None = None,
     B = np.stack(
         [-np.sin(2 * np.pi * x[:, 1]), np.sin(4 * np.pi * x[:, 0]), np.zeros(n)], -1
     ) / np.sqrt(4 * np.pi)
-    return make_particles(config, x, m, v=v, B=B, P=p0, headroom=headroom)
+    return make_particles(config, x, m, v=v, B=B, P=p0,
+                          headroom=HEADROOM if headroom is None else headroom)

@@ -189,7 +189,7 @@ def shock_tube(
     inflow_time: float = 0.0,
     normalise_mass: bool = True,
     config: Config | None = None,
-    headroom: Headroom | None = TUBE_HEADROOM,
+    headroom: Headroom | None = None,
     **config_changes,
 ):
     """A 1D MHD Riemann problem with equal-mass particles.
@@ -215,8 +215,8 @@ def shock_tube(
         config: base `Config` (default: ``MHD_DEFAULTS`` with the resistivity
             ``SHOCK_TUBE_RESISTIVITY``, fixed alpha_B = 1 and v_sig,B = |v_a - v_b|); its box is
             replaced.
-        headroom: the neighbour list's room for the flow (`jspmhd.Headroom`; default
-            ``TUBE_HEADROOM``; None: the general default).
+        headroom: the neighbour list's room for the flow (`jspmhd.Headroom`; None:
+            ``TUBE_HEADROOM``).
         **config_changes: passed to ``Config.replace`` (e.g. ``energy_variable="thermal"``).
 
     Returns: (particles, config); ``particles.fixed`` marks the boundary layers.
@@ -276,4 +276,4 @@ def shock_tube(
         factor = lattice_density_factor(probe.kernel, hfact)
         m, h0 = m / factor, h0 / factor
     return make_particles(config, x[:, None], m, v=v, B=B, P=q["P"], h=h0, fixed=fixed,
-                          headroom=headroom)
+                          headroom=TUBE_HEADROOM if headroom is None else headroom)
