@@ -2,6 +2,7 @@
 
     python benchmarks/side_by_side.py [orszag-tang blast-wave brio-wu] [--anchor PATH]
                                       [--once] [--jspmhd-only] [--t-end T] [--resolution N]
+                                      [--timings]
 
 For each problem it runs ndspmhd (the seed authors' Fortran SPMHD code, through the anchor
 script ``ndspmhd.sh orszag-tang|blast``, which builds it with gfortran and prints
@@ -13,7 +14,10 @@ the cache that run filled (a rerun). It prints both walls, the steps and the rat
 The anchor is taken from ``--anchor``, else ``$NDSPMHD_ANCHOR``, else
 ``../shared/anchors/ndspmhd.sh`` beside the repository. Where it (or gfortran) is missing,
 or for problems it does not have (brio-wu), the ndspmhd column says so and only jspmhd runs.
-Wall times on a shared machine are noisy: compare ratios from one invocation.
+Wall times on a shared machine are noisy: compare ratios from one invocation. With
+``--timings`` it also prints the time table each jspmhd run ends with (`jspmhd._timing`):
+where a first run's seconds go (imports, setup, tracing, lowering, XLA compilation, the
+steps).
 """
 
 from __future__ import annotations
@@ -29,6 +33,10 @@ import tempfile
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from jspmhd._timing import parse_table  # noqa: E402  (no JAX backend is started by it)
+
 # jspmhd problem -> the anchor's name for it
 ANCHOR_NAMES = {"orszag-tang": "orszag-tang", "blast-wave": "blast"}
 DONE = re.compile(r"done: t = \S+, (\d+) steps in ([\d.]+) s \(compile ([\d.]+) s\)")
@@ -60,7 +68,8 @@ def run_ndspmhd(anchor: pathlib.Path | None, problem: str) -> dict:
 
 def run_jspmhd(problem: str, cache_dir: str, workdir: str, extra=()) -> dict:
     env = dict(os.environ, JSPMHD_CACHE_DIR=cache_dir)
-    env.pop("JSPMHD_COMPILATION_CACHE", None)
+    for name in ("JSPMHD_COMPILATION_CACHE", "JSPMHD_PROGRAM_CACHE"):  # a user's defaults
+        env.pop(name, None)
     cmd = [sys.executable, "-m", "jspmhd.cli", "run", problem, "--no-plot",
            "--out", os.path.join(workdir, f"{problem}.h5"), *extra]
     start = time.perf_counter()
@@ -70,7 +79,10 @@ def run_jspmhd(problem: str, cache_dir: str, workdir: str, extra=()) -> dict:
     if proc.returncode != 0 or m is None:
         tail = (proc.stderr.strip().splitlines() or ["?"])[-1]
         raise RuntimeError(f"jspmhd run {problem} failed: {tail}")
-    return {"wall": wall, "steps": int(m.group(1)), "compile": float(m.group(3))}
+    lines = proc.stderr.splitlines()
+    table = next((lines[i:] for i, line in enumerate(lines) if line.startswith("time (s)")), [])
+    return {"wall": wall, "steps": int(m.group(1)), "compile": float(m.group(3)),
+            "table": "\n".join(table), "timings": parse_table(proc.stderr)}
 
 
 def main(argv=None) -> list[dict]:
@@ -81,6 +93,9 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--jspmhd-only", action="store_true", help="do not run ndspmhd")
     ap.add_argument("--t-end", default=None, help="jspmhd end time (toy runs)")
     ap.add_argument("--resolution", default=None, help="jspmhd resolution (toy runs)")
+    ap.add_argument("--timings", action="store_true",
+                    help="also print each jspmhd run's time table (import, setup, run: "
+                         "tracing, lowering, XLA compilation, cache loads, the rest)")
     args = ap.parse_args(argv)
     extra = [a for k, v in (("--t-end", args.t_end), ("--resolution", args.resolution))
              if v is not None for a in (k, str(v))]
@@ -108,6 +123,11 @@ def main(argv=None) -> list[dict]:
             if warm is not None:
                 line += f" / {warm['wall'] / nd['wall']:.2f}"
         print(line, flush=True)
+        if args.timings:
+            for label, r in (("first run", cold), ("again", warm)):
+                if r is not None and r["table"]:
+                    print(f"  jspmhd {label}:\n    " + r["table"].replace("\n", "\n    "),
+                          flush=True)
     return rows
 
 

@@ -7,8 +7,11 @@ float32 (``jspmhd.astype(tree, jnp.float32)``).
 """
 
 import os
+import time as _time
 
-import jax
+_IMPORT_START = _time.perf_counter()  # the CLI's closing time table reports the imports
+
+import jax  # noqa: E402
 
 # XLA:CPU defaults, added to XLA_FLAGS unless the user set the flag, or asked us not to
 # (JSPMHD_XLA_FLAGS=keep); only effective before JAX has created its CPU backend:

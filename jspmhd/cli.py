@@ -19,6 +19,7 @@ import gc
 import json
 import math
 import sys
+import time as _time
 import warnings
 
 __all__ = ["main", "console_main"]
@@ -196,8 +197,12 @@ def _devices(args):
 
 
 def _run_command(args) -> int:
+    from . import _IMPORT_START
     from . import problems as _problems
+    from ._timing import format_table, phase_clock
     from .simulation import resume, run
+
+    phases = {"import": {"wall": _time.perf_counter() - _IMPORT_START}}
 
     t_end = _positive("--t-end", args.t_end)
     output_every = _positive("--output-every", args.output_every)
@@ -218,8 +223,9 @@ def _run_command(args) -> int:
         out = args.out or args.restart
         log(f"restarting {args.restart} from t = {info.times[-1]:.6g}"
             + (f", writing {out}" if out != args.restart else ""))
-        resume(args.restart, t_end, out=out if out != args.restart else None,
-               log=log, progress=not args.quiet, devices=_devices(args))
+        with phase_clock() as phases["run"]:
+            resume(args.restart, t_end, out=out if out != args.restart else None,
+                   log=log, progress=not args.quiet, devices=_devices(args))
     else:
         if not args.problem:
             raise UsageError("run: a PROBLEM is required (see `jspmhd list`) unless "
@@ -259,22 +265,24 @@ def _run_command(args) -> int:
         out = args.out or f"{spec.name}.h5"
         log(f"setting up {spec.name} "
             + " ".join(f"{k}={v}" for k, v in {**kwargs, **changes}.items()))
-        try:
-            particles, config = spec.setup(**kwargs, **changes)
-        except (TypeError, ValueError) as exc:
-            if not (changes or kwargs):
-                raise
-            # a setup's message names its parameter; --resolution is one of them
-            given = "--resolution" if str(exc).startswith("resolution:") else "--set"
-            raise UsageError(f"{given}: {exc}") from None
+        with phase_clock() as phases["setup"]:
+            try:
+                particles, config = spec.setup(**kwargs, **changes)
+            except (TypeError, ValueError) as exc:
+                if not (changes or kwargs):
+                    raise
+                # a setup's message names its parameter; --resolution is one of them
+                given = "--resolution" if str(exc).startswith("resolution:") else "--set"
+                raise UsageError(f"{given}: {exc}") from None
         metadata = {"problem_parameters": {**kwargs, **changes}, "dtype": args.dtype}
         riemann = spec.riemann_problem(config, **kwargs)
         if riemann is not None:  # plots overlay the exact solution
             metadata["riemann"] = riemann
         log(f"{particles.n} particles, {config.ndim}D, t_end = {t_end:g}, snapshots every "
             f"{every:g}, writing {out}")
-        run(particles, config, t_end, output_every=every, out=out, problem=spec.name,
-            metadata=metadata, log=log, progress=not args.quiet, devices=_devices(args))
+        with phase_clock() as phases["run"]:
+            run(particles, config, t_end, output_every=every, out=out, problem=spec.name,
+                metadata=metadata, log=log, progress=not args.quiet, devices=_devices(args))
     import jax
 
     if jax.process_index() != 0:  # process 0 wrote the file and reports
@@ -283,8 +291,12 @@ def _run_command(args) -> int:
     if not args.no_plot:
         from .plotting import plot_snapshot
 
-        png = plot_snapshot(out, -1)
+        with phase_clock() as phases["plot"]:
+            png = plot_snapshot(out, -1)
         print(f"wrote {png}")
+    # where the time went (as Phantom's timers): JAX's tracing, lowering, XLA compilation
+    # and compilation-cache loads per phase; "other" ran the compiled steps, wrote files
+    log(format_table(phases, total=_time.perf_counter() - _IMPORT_START))
     return 0
 
 

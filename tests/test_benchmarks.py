@@ -23,13 +23,28 @@ def test_bench_tune_runs_at_toy_size(capsys):
 
 
 def test_side_by_side_runs_at_toy_size(capsys):
-    rows = _load("side_by_side").main(["shock-tube", "--jspmhd-only", "--t-end", "0.002"])
+    rows = _load("side_by_side").main(["shock-tube", "--jspmhd-only", "--t-end", "0.002",
+                                       "--timings"])
     out = capsys.readouterr().out
     (row,) = rows
     assert "skipped" in row["ndspmhd"] and "skipped" in out
     assert row["cold"]["steps"] > 0 and row["warm"]["steps"] == row["cold"]["steps"]
     # the rerun loads what the first run compiled
     assert row["warm"]["compile"] < row["cold"]["compile"]
+    # the time tables: the first run traces and compiles its steps; the rerun does neither
+    # (the program store and the compilation cache serve them; a few op-by-op conversions
+    # outside the compiled steps still trace and load)
+    assert out.count("time (s)") == 2 and "jspmhd first run:" in out
+    cold, warm = row["cold"]["timings"]["run"], row["warm"]["timings"]["run"]
+    assert cold["trace"] > 0.1 and cold["compile"] > 0.5
+    assert warm["trace"] < 0.2 * cold["trace"] and warm["compile"] < 0.1 * cold["compile"]
+    assert warm["cache"] > 0
+    for table in (row["cold"]["timings"], row["warm"]["timings"]):
+        assert set(table) == {"import", "setup", "run", "total"}
+        for phase in ("setup", "run"):  # the columns add up to the wall time (2-digit text)
+            t = table[phase]
+            parts = t["trace"] + t["lower"] + t["compile"] + t["cache"] + t["other"]
+            assert abs(parts - t["wall"]) <= 0.03, table
 
 
 def test_bench_devices_runs_at_toy_size(capsys):

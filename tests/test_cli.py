@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from jspmhd import io
+from jspmhd._timing import parse_table
 from jspmhd.cli import main
 
 
@@ -77,6 +78,14 @@ def test_run_info_plot_restart(capsys, tmp_path):
     assert main(argv) == 0
     captured = capsys.readouterr()
     assert str(out) in captured.out
+    # the closing time table: one row per phase, the columns adding up to the wall time
+    table = parse_table(captured.err)
+    assert set(table) == {"import", "setup", "run", "plot", "total"}
+    for phase in ("setup", "run", "plot"):
+        t = table[phase]
+        parts = t["trace"] + t["lower"] + t["compile"] + t["cache"] + t["other"]
+        assert abs(parts - t["wall"]) <= 0.03, table
+    assert table["total"]["wall"] >= table["run"]["wall"] + table["setup"]["wall"]
     png = tmp_path / "ot.png"
     assert png.exists() and str(png) in captured.out
     data = io.read(out)
