@@ -201,6 +201,7 @@ class Writer:
                 self.n_snapshots = len(src.groups)
                 if src.base_snapshots is not None:
                     root["base_snapshots"] = src.base_snapshots
+                self._rows = [src.diagnostics()]
         else:
             _remove_dir(self.journal)
             self.journal.mkdir(parents=True)
@@ -209,6 +210,9 @@ class Writer:
                     "energy_variable": config.energy_variable,
                     "config": json.dumps(config_to_dict(config))}
             self.n_snapshots = 0
+            self._rows = []
+        # the diagnostics rows of every snapshot the journal holds, in order, so that `close`
+        # need not read them back from each part (101 parts of a Brio-Wu run: 0.8 s)
         root["schema_version"] = SCHEMA_VERSION
         for key, value in (attrs or {}).items():
             root[key] = _encode(value)
@@ -266,14 +270,14 @@ class Writer:
             if neighbours is not None:
                 g.attrs["neighbours"] = neighbours
             for name, value in data.items():
-                g.create_dataset(name, data=value)
+                _write_dataset(g, name, value)
             if host_rates is not None:
                 r = g.create_group("rates")
                 for name, value in host_rates.items():
-                    r.create_dataset(name, data=value)
+                    _write_dataset(r, name, value)
             d = f.create_group("diagnostics")
             for key, value in host_rows.items():
-                d.create_dataset(key, data=value)
+                _write_dataset(d, key, value)
 
         def job():
             try:
@@ -289,6 +293,7 @@ class Writer:
                 on_written()
 
         self.n_snapshots = index + 1
+        self._rows.append(host_rows)
         if self._pool is None:
             try:
                 job()
@@ -341,7 +346,11 @@ class Writer:
         finally:
             if self._pool is not None:
                 self._pool.shutdown(wait=True)
-        consolidate(self.path, fsync=self.fsync)
+        rows = None
+        if failed is None and self._error is None:  # every part is on disk: its rows are known
+            rows = _concatenate_rows(self._rows)
+        consolidate(self.path, fsync=self.fsync, diagnostics=rows,
+                    n_snapshots=self.n_snapshots if rows is not None else None)
         if failed is not None and not reported:
             raise failed
 
@@ -401,6 +410,18 @@ def _atomic_h5(target: Path, fill, fsync: bool) -> None:
         raise
     if fsync:
         _sync_dir(target.parent)
+
+
+def _write_dataset(group: h5py.Group, name: str, value) -> None:
+    """``group.create_dataset(name, data=value)`` (a contiguous dataset of value's type and
+    shape) through h5py's low-level API: the same dataset, written in about half the time
+    (h5py's high-level path costs ~0.3 ms per dataset; a snapshot part has ~40 of them)."""
+    value = np.asarray(value, order="C")  # (ascontiguousarray would make a 0-d array 1-d)
+    space = (h5py.h5s.create(h5py.h5s.SCALAR) if value.ndim == 0
+             else h5py.h5s.create_simple(value.shape))
+    dataset = h5py.h5d.create(group.id, name.encode(), h5py.h5t.py_create(value.dtype,
+                                                                         logical=True), space)
+    dataset.write(h5py.h5s.ALL, h5py.h5s.ALL, value)
 
 
 def _write_part(target: Path, fill, fsync: bool) -> None:
@@ -528,11 +549,25 @@ class _Source:
         self.close()
 
 
-def _write_run_file(target: Path, src: _Source, fsync: bool, n: int | None = None) -> None:
+def _concatenate_rows(pieces: list[dict]) -> dict[str, np.ndarray] | None:
+    """Diagnostics rows (dicts of arrays with a common leading length) joined in order, or
+    None where the pieces do not all have the same keys."""
+    pieces = [p for p in pieces if p]
+    if not pieces:
+        return {}
+    keys = list(pieces[0])
+    if any(list(p) != keys for p in pieces):
+        return None
+    return {k: np.concatenate([np.asarray(p[k]) for p in pieces]) for k in keys}
+
+
+def _write_run_file(target: Path, src: _Source, fsync: bool, n: int | None = None,
+                    diagnostics: dict | None = None) -> None:
     """The single-file form of ``src`` (its first ``n`` snapshots, all if None, and their
-    diagnostics rows), written atomically to ``target``."""
+    diagnostics rows: ``diagnostics`` where given, else read from ``src``), written
+    atomically to ``target``."""
     groups = src.groups if n is None else src.groups[:n]
-    diag = src.diagnostics()
+    diag = src.diagnostics() if diagnostics is None else diagnostics
     if n is not None and groups and "step" in diag:
         keep = int(np.sum(diag["step"] <= int(groups[-1].attrs["step"])))
         diag = {k: v[:keep] for k, v in diag.items()}
@@ -551,9 +586,14 @@ def _write_run_file(target: Path, src: _Source, fsync: bool, n: int | None = Non
     _atomic_h5(target, fill, fsync)
 
 
-def consolidate(path, *, fsync: bool = True) -> bool:
+def consolidate(path, *, fsync: bool = True, diagnostics: dict | None = None,
+                n_snapshots: int | None = None) -> bool:
     """Turn the journal of run ``path`` (an unfinished or killed run) into the single run file,
     atomically, and remove the journal. Returns False if there was no journal.
+
+    ``diagnostics`` (the writer's own copy of every row the journal holds, with
+    ``n_snapshots`` the number of snapshots it wrote them for) saves reading the rows back
+    from each part; they are used only if the journal holds exactly that many snapshots.
 
     Raises OSError (the journal is kept, still readable) if the file cannot be written.
     """
@@ -562,7 +602,9 @@ def consolidate(path, *, fsync: bool = True) -> bool:
         return False
     try:
         with _Source(path) as src:
-            _write_run_file(Path(path), src, fsync)
+            if n_snapshots is None or len(src.groups) != n_snapshots:
+                diagnostics = None
+            _write_run_file(Path(path), src, fsync, diagnostics=diagnostics)
     except OSError as err:
         raise OSError(f"{path}: could not write the run file ({err.strerror or err}); the "
                       f"run is kept in {journal} (readable; resume it to finish)") from None

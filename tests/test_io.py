@@ -101,6 +101,33 @@ def test_restart_is_bitwise(reference, tmp_path):
     np.testing.assert_array_equal(data.diagnostics["step"], diag["step"])
 
 
+def test_consolidation_with_the_writers_rows_equals_reading_them_back(state, reference,
+                                                                       tmp_path, monkeypatch):
+    """`Writer.close` hands its own copy of the diagnostics rows to the consolidation
+    instead of reading them back from every part: the file is the same, for a fresh run and a
+    resumed one (whose earlier rows the writer read when it opened the journal)."""
+    path, _, _ = reference
+    p, cfg = state
+    resumed = tmp_path / "resumed.h5"
+    shutil.copyfile(path, resumed)
+    resume(resumed, index=1, log=None, steps_per_chunk=4)
+    mine = {"fresh": io.read(path).diagnostics, "resumed": io.read(resumed).diagnostics}
+
+    monkeypatch.setattr(io, "_concatenate_rows", lambda pieces: None)  # read them back
+    again = tmp_path / "again.h5"
+    run(p, cfg, T_END, output_every=EVERY, out=again, problem="wave1d", log=None,
+        steps_per_chunk=4)
+    shutil.copyfile(path, resumed)
+    resume(resumed, index=1, log=None, steps_per_chunk=4)
+    read_back = {"fresh": io.read(again).diagnostics, "resumed": io.read(resumed).diagnostics}
+    for case in mine:
+        assert sorted(mine[case]) == sorted(read_back[case]) and len(mine[case]) > 5
+        for key, value in mine[case].items():
+            assert value.dtype == read_back[case][key].dtype, (case, key)
+            np.testing.assert_array_equal(value, read_back[case][key])
+        assert len(mine[case]["step"]) == int(mine[case]["step"][-1]) + 1
+
+
 def test_interrupted_run_leaves_readable_file(state, tmp_path):
     p, cfg = state
     path = tmp_path / "interrupted.h5"
