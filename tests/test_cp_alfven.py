@@ -147,15 +147,15 @@ def test_converges_at_second_order_2d():
 
 
 @pytest.mark.slow
-def test_converges_at_second_order_3d():
+@pytest.mark.parametrize("kernel", ["cubic", "quintic"])
+def test_converges_at_second_order_3d(kernel):
     """3D (Gardiner & Stone 2008 box, 3456 / 27648 / 221184 particles), one period,
-    8 -> 16 -> 32 particles per wavelength, quintic kernel: ratio >= 3 (measured: B_perp
-    0.1053, 0.02814, 0.006980, ratios 3.74 and 4.03; v_perp 3.74, 4.02; the 32 run takes 24
-    min on two CPU cores).
-
-    The cubic spline gives 4.15 from 8 to 16, but its lattice-shear floor (as in 2D, 3.5e-3 at
-    16) predicts about 3.0 from 16 to 32, at the target's edge.
+    8 -> 16 -> 32 particles per wavelength: ratio >= 3. Measured with the cubic spline: B_perp
+    0.06563, 0.01583, 0.004102, ratios 4.15 and 3.86; v_perp 4.09, 4.03 (the 32 run takes 9
+    min on two CPU cores; the 2D lattice-shear floor had predicted about 3.0 from 16 to 32).
+    With the quintic: B_perp 0.1053, 0.02814, 0.006980, ratios 3.74 and 4.03; v_perp 3.74,
+    4.02 (24 min).
     """
-    errors = [_errors(3, n, 1.0, kernel="quintic") for n in (8, 16, 32)]
+    errors = [_errors(3, n, 1.0, kernel=kernel) for n in (8, 16, 32)]
     for key in ("B_perp", "v_perp"):
         assert min(_ratios(errors, key)) >= 3.0, (key, errors)
