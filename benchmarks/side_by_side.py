@@ -7,7 +7,8 @@
 For each problem it runs ndspmhd (the seed authors' Fortran SPMHD code, through the anchor
 script ``ndspmhd.sh orszag-tang|blast``, which builds it with gfortran and prints
 ``ndspmhd <problem> wall <s> steps <n> particles <N>`` as its last line), then
-``jspmhd run PROBLEM --no-plot`` (its defaults: 10 snapshots) as a fresh process, twice:
+``jspmhd run PROBLEM --no-plot`` (its defaults: 10 snapshots; Brio-Wu with 100 outputs,
+``--output-every 0.001``) as a fresh process, twice:
 first with an empty compilation cache (a first run after a fresh install), then again with
 the cache that run filled (a rerun). It prints both walls, the steps and the ratio jspmhd / ndspmhd.
 
@@ -39,6 +40,9 @@ from jspmhd._timing import parse_table  # noqa: E402  (no JAX backend is started
 
 # jspmhd problem -> the anchor's name for it
 ANCHOR_NAMES = {"orszag-tang": "orszag-tang", "blast-wave": "blast"}
+# the outputs a problem's figure is measured with (else the run's default, 10 snapshots):
+# Brio-Wu's whole-process figure is for 100 outputs, one every 0.001 to t = 0.1
+PROBLEM_ARGS = {"brio-wu": ["--output-every", "0.001"]}
 DONE = re.compile(r"done: t = \S+, (\d+) steps in ([\d.]+) s \(compile ([\d.]+) s\)")
 
 
@@ -71,7 +75,8 @@ def run_jspmhd(problem: str, cache_dir: str, workdir: str, extra=()) -> dict:
     for name in ("JSPMHD_COMPILATION_CACHE", "JSPMHD_PROGRAM_CACHE"):  # a user's defaults
         env.pop(name, None)
     cmd = [sys.executable, "-m", "jspmhd.cli", "run", problem, "--no-plot",
-           "--out", os.path.join(workdir, f"{problem}.h5"), *extra]
+           "--out", os.path.join(workdir, f"{problem}.h5"), *PROBLEM_ARGS.get(problem, []),
+           *extra]
     start = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=workdir)
     wall = time.perf_counter() - start
