@@ -191,6 +191,11 @@ class Writer:
 
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="jspmhd-io")
         self._pending: list = []
+        # the diagnostics rows of every snapshot the journal holds, in order (the journal's
+        # earlier ones, read once, then one dict per written snapshot), so that `close` need
+        # not read them back from each part (for the 101 parts of a Brio-Wu run that was half
+        # of the consolidation)
+        self._rows: list[dict] = []
         self._error: SnapshotWriteError | None = None
         self._reported = False  # the failure was raised to the caller already
         if append:
@@ -201,7 +206,7 @@ class Writer:
                 self.n_snapshots = len(src.groups)
                 if src.base_snapshots is not None:
                     root["base_snapshots"] = src.base_snapshots
-                self._rows = [src.diagnostics()]
+                self._rows.append(src.diagnostics())
         else:
             _remove_dir(self.journal)
             self.journal.mkdir(parents=True)
@@ -210,9 +215,6 @@ class Writer:
                     "energy_variable": config.energy_variable,
                     "config": json.dumps(config_to_dict(config))}
             self.n_snapshots = 0
-            self._rows = []
-        # the diagnostics rows of every snapshot the journal holds, in order, so that `close`
-        # need not read them back from each part (101 parts of a Brio-Wu run: 0.8 s)
         root["schema_version"] = SCHEMA_VERSION
         for key, value in (attrs or {}).items():
             root[key] = _encode(value)
