@@ -1,7 +1,8 @@
-"""``python -m jspmhd``: the command line (`jspmhd.cli.main`)."""
+"""``python -m jspmhd``: the command line, as the ``jspmhd`` command
+(`jspmhd.cli.console_main`)."""
 
 import sys
 
-from .cli import main
+from .cli import console_main
 
-sys.exit(main())
+sys.exit(console_main())

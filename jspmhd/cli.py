@@ -24,6 +24,9 @@ import warnings
 
 __all__ = ["main", "console_main"]
 
+# set by `console_main`: the time table then reports the imports of this process
+_IN_PROCESS_OF_ITS_OWN = False
+
 
 class UsageError(Exception):
     """A bad command-line argument (exit status 2)."""
@@ -202,7 +205,11 @@ def _run_command(args) -> int:
     from ._timing import format_table, phase_clock
     from .simulation import resume, run
 
-    phases = {"import": {"wall": _time.perf_counter() - _IMPORT_START}}
+    # the time table's clock: from the imports in a process of its own (`console_main`),
+    # else (a notebook or test calling `main`) from this command's start
+    origin = _IMPORT_START if _IN_PROCESS_OF_ITS_OWN else _time.perf_counter()
+    phases = ({"import": {"wall": _time.perf_counter() - _IMPORT_START}}
+              if _IN_PROCESS_OF_ITS_OWN else {})
 
     t_end = _positive("--t-end", args.t_end)
     output_every = _positive("--output-every", args.output_every)
@@ -296,7 +303,7 @@ def _run_command(args) -> int:
         print(f"wrote {png}")
     # where the time went (as Phantom's timers): JAX's tracing, lowering, XLA compilation
     # and compilation-cache loads per phase; "other" ran the compiled steps, wrote files
-    log(format_table(phases, total=_time.perf_counter() - _IMPORT_START))
+    log(format_table(phases, total=_time.perf_counter() - origin))
     return 0
 
 
@@ -406,7 +413,10 @@ def console_main(argv=None) -> int:
     created (jax, jspmhd), and at the end all objects, are frozen out of the cyclic garbage
     collector (`gc.freeze`): its collections during the run and at exit then do not walk
     them again (a Brio-Wu rerun: 4.7 -> 4.2 s, median of five). In-process callers (tests,
-    notebooks) call `main`, which leaves the collector alone."""
+    notebooks) call `main`, which leaves the collector alone (and whose time table has no
+    import row: the process's imports are not the command's)."""
+    global _IN_PROCESS_OF_ITS_OWN
+    _IN_PROCESS_OF_ITS_OWN = True
     gc.freeze()
     try:
         return main(argv)

@@ -79,8 +79,8 @@ def test_run_info_plot_restart(capsys, tmp_path):
     captured = capsys.readouterr()
     assert str(out) in captured.out
     # the closing time table: one row per phase, the columns adding up to the wall time
-    table = parse_table(captured.err)
-    assert set(table) == {"import", "setup", "run", "plot", "total"}
+    table = parse_table(captured.err)  # (in process: no import row; the CLI process has one)
+    assert set(table) == {"setup", "run", "plot", "total"}
     for phase in ("setup", "run", "plot"):
         t = table[phase]
         parts = t["trace"] + t["lower"] + t["compile"] + t["cache"] + t["other"]
