@@ -348,11 +348,9 @@ class Writer:
         finally:
             if self._pool is not None:
                 self._pool.shutdown(wait=True)
-        rows = None
-        if failed is None and self._error is None:  # every part is on disk: its rows are known
-            rows = _concatenate_rows(self._rows)
-        consolidate(self.path, fsync=self.fsync, diagnostics=rows,
-                    n_snapshots=self.n_snapshots if rows is not None else None)
+        # every part on disk: the writer's rows are theirs (else they are read back)
+        rows = _join_rows(self._rows) if failed is None and self._error is None else None
+        consolidate(self.path, fsync=self.fsync, diagnostics=rows, n_snapshots=self.n_snapshots)
         if failed is not None and not reported:
             raise failed
 
@@ -528,15 +526,14 @@ class _Source:
 
     def diagnostics(self) -> dict[str, np.ndarray]:
         """The time series: every source's rows (the base's up to its last used step)."""
-        pieces: dict[str, list] = {}
+        pieces = []
         for group, last_step in self.diag_sources:
             keep = None
             if last_step is not None and "step" in group:
                 keep = int(np.sum(group["step"][()] <= last_step))
-            for key, ds in group.items():
-                value = ds[()]
-                pieces.setdefault(key, []).append(value if keep is None else value[:keep])
-        return {k: np.concatenate(v) for k, v in pieces.items()}
+            pieces.append({key: ds[()] if keep is None else ds[()][:keep]
+                           for key, ds in group.items()})
+        return _join_rows(pieces)
 
     def close(self) -> None:
         for f in self.files:
@@ -551,16 +548,15 @@ class _Source:
         self.close()
 
 
-def _concatenate_rows(pieces: list[dict]) -> dict[str, np.ndarray] | None:
-    """Diagnostics rows (dicts of arrays with a common leading length) joined in order, or
-    None where the pieces do not all have the same keys."""
-    pieces = [p for p in pieces if p]
-    if not pieces:
-        return {}
-    keys = list(pieces[0])
-    if any(list(p) != keys for p in pieces):
-        return None
-    return {k: np.concatenate([np.asarray(p[k]) for p in pieces]) for k in keys}
+def _join_rows(pieces: list[dict]) -> dict[str, np.ndarray]:
+    """Diagnostics rows (dicts of arrays, each with a common leading length) joined in
+    order, key by key: the time series of a run's snapshots, read from its parts
+    (`_Source.diagnostics`) or held by its writer (`Writer.close`)."""
+    joined: dict[str, list] = {}
+    for piece in pieces:
+        for key, value in piece.items():
+            joined.setdefault(key, []).append(np.asarray(value))
+    return {k: np.concatenate(v) for k, v in joined.items()}
 
 
 def _write_run_file(target: Path, src: _Source, fsync: bool, n: int | None = None,

@@ -113,7 +113,9 @@ def test_consolidation_with_the_writers_rows_equals_reading_them_back(state, ref
     resume(resumed, index=1, log=None, steps_per_chunk=4)
     mine = {"fresh": io.read(path).diagnostics, "resumed": io.read(resumed).diagnostics}
 
-    monkeypatch.setattr(io, "_concatenate_rows", lambda pieces: None)  # read them back
+    consolidate = io.consolidate  # the same runs, with the rows read back from the parts
+    monkeypatch.setattr(io, "consolidate", lambda path, *, diagnostics=None, **kw:
+                        consolidate(path, **kw))
     again = tmp_path / "again.h5"
     run(p, cfg, T_END, output_every=EVERY, out=again, problem="wave1d", log=None,
         steps_per_chunk=4)
