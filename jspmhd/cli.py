@@ -207,9 +207,10 @@ def _run_command(args) -> int:
 
     # the time table's clock: from the imports in a process of its own (`console_main`),
     # else (a notebook or test calling `main`) from this command's start
-    origin = _IMPORT_START if _IN_PROCESS_OF_ITS_OWN else _time.perf_counter()
-    phases = ({"import": {"wall": _time.perf_counter() - _IMPORT_START}}
-              if _IN_PROCESS_OF_ITS_OWN else {})
+    origin, phases = _time.perf_counter(), {}
+    if _IN_PROCESS_OF_ITS_OWN:
+        phases["import"] = {"wall": origin - _IMPORT_START}
+        origin = _IMPORT_START
 
     t_end = _positive("--t-end", args.t_end)
     output_every = _positive("--output-every", args.output_every)
