@@ -54,14 +54,20 @@ _TRUSTED = frozenset({"jspmhd", "equinox", "jax", "jaxlib", "numpy", "ml_dtypes"
                       "typing", "diffrax", "lineax", "optimistix"})
 
 
+class _ArrayLeaf(tuple):
+    """An array leaf's place in a session cache key: (shape, dtype, weak type, sharding)
+    (a type of its own, so that it never equals a static leaf's value)."""
+
+
 def _key(name, args, compiler_options):
-    dynamic, static = eqx.partition(args, eqx.is_array)
-    leaves, treedef = jax.tree.flatten(dynamic)
-    static_leaves, static_def = jax.tree.flatten(static)
+    # one flatten of the whole arguments (not a partition into two trees and two flattens):
+    # this runs before every chunk of a run, ~1 ms less each
+    leaves, treedef = jax.tree.flatten(args)
     options = tuple(sorted((compiler_options or {}).items()))
-    return (name, options, treedef, static_def, tuple(static_leaves),
-            tuple((a.shape, a.dtype, getattr(a, "weak_type", False),
-                   getattr(a, "sharding", None)) for a in leaves))
+    return (name, options, treedef, tuple(
+        _ArrayLeaf((a.shape, a.dtype, getattr(a, "weak_type", False),
+                    getattr(a, "sharding", None))) if eqx.is_array(a) else a
+        for a in leaves))
 
 
 def compiled(name: str, fn, args: tuple, compiler_options: dict | None = None):
@@ -257,7 +263,9 @@ def _stored_or_exported(name, fn, args, compiler_options):
     slots, out_tree = jax.tree.flatten(template, is_leaf=lambda x: isinstance(x, _Slot))
 
     def run(*call_args):
-        outputs = program(*jax.tree.leaves(eqx.filter(call_args, eqx.is_array)))
+        # (the array leaves in flatten order, as `eqx.filter` + `jax.tree.leaves` gives them,
+        # without building the filtered tree: ~1 ms less per chunk of a run)
+        outputs = program(*[a for a in jax.tree.leaves(call_args) if eqx.is_array(a)])
         return jax.tree.unflatten(out_tree, [outputs[s.index] if isinstance(s, _Slot) else s
                                              for s in slots])
 

@@ -41,9 +41,11 @@ stops before the first step whose list overflowed (that step is not taken); the 
 re-allocates bigger buffers (one recompile) and goes on from the last valid state, so a run
 never continues on a truncated list and never redoes a valid step.
 
-`run` uses the adaptive inner scan as its (non-differentiated) fast path too, compiled once
-per configuration as chunks of ``steps_per_chunk`` steps toward the next output time: the
-skipped iterations cost nothing, so a ``while_loop`` would gain nothing. The chunk boundaries
+`run` (never differentiated) advances in chunks of at most ``steps_per_chunk`` steps toward
+the next output time, compiled once per configuration as a ``lax.while_loop`` around the same
+step (`_advance_until`): a scan's skipped slots are not free (its ``lax.cond`` copies the
+whole carry through each: 1.5 ms per slot on Orszag-Tang 128^2; the blast wave's 10
+intervals of ~14 steps in chunks of 64 took 7% longer). The chunk boundaries
 are the output times and every step depends only on the carried state (particles, rates,
 t, step), all of which the HDF5 snapshots store, so `resume` reproduces an uninterrupted run
 bitwise on the same machine and dtype.
@@ -257,6 +259,55 @@ def _advance_adaptive(integrator, config, carry: _Carry, t1, length: int,
         return new, (new.row, active)
 
     return jax.lax.scan(body, carry, jnp.arange(-1, length))
+
+
+def _advance_until(integrator, config, carry: _Carry, t1, length: int):
+    """`_advance_adaptive` with ``stop_on_overflow``, as a ``lax.while_loop`` that ends when
+    ``t1`` is reached (or a list overflowed, or ``length`` steps were taken): the forward-only
+    chunk of `run`. The same steps and rows as the scan (the skipped slots are not run at
+    all, where the scan's ``lax.cond`` copied the whole carry through each of them: 1.5 ms
+    per skipped slot on Orszag-Tang 128^2, 30 us in the 1D Brio-Wu tube); not
+    reverse-differentiable.
+
+    Returns: (carry, (rows (length + 1, ...), valid (length + 1,) bool)); slot 0 is the
+    initial evaluation of a pending carry, the slots after the last step are zeros, not
+    valid.
+    """
+    t1 = jnp.asarray(t1, carry.t.dtype)
+
+    def active(c):
+        return (c.pending | (c.t < t1)) & ~c.overflow
+
+    def keep_going(state):
+        c, slot, _, _ = state
+        return (slot <= length) & active(c)
+
+    @jax.checkpoint
+    def do(c, config):
+        remaining = t1 - c.t
+        last = c.rates.dt >= remaining
+        dt = jnp.where(last, remaining, c.rates.dt)
+        return _take_step(integrator, config, c, dt, jnp.where(last, t1, c.t + dt))
+
+    def body(state):
+        c, slot, rows, valid = state
+        # (the step inside a conditional, as in the scan: the same program, bitwise the same
+        # results, and 10% faster than the step inlined in the loop body, which XLA fuses
+        # differently)
+        new = jax.lax.cond(active(c), do, lambda c, config: c, c, config)
+        # a step whose list overflowed is not taken (see `_advance_adaptive`)
+        failed = new.overflow
+        kept = dataclasses.replace(c, overflow=new.overflow, nb_stats=new.nb_stats)
+        new = jax.tree.map(lambda a, b: jnp.where(failed, a, b), kept, new)
+        rows = jax.tree.map(lambda r, v: r.at[slot].set(v), rows, new.row)
+        return new, slot + 1, rows, valid.at[slot].set(~failed)
+
+    rows = jax.tree.map(lambda a: jnp.zeros((length + 1,) + a.shape, a.dtype), carry.row)
+    # slot 0 is the initial evaluation of a pending carry (else the first step is slot 1)
+    first = jnp.where(carry.pending, 0, 1).astype(jnp.int32)
+    carry, _, rows, valid = jax.lax.while_loop(
+        keep_going, body, (carry, first, rows, jnp.zeros((length + 1,), bool)))
+    return carry, (rows, valid)
 
 
 def _advance_fixed(integrator, config, carry: _Carry, t1, n_steps: int):
@@ -583,8 +634,7 @@ def _check_converged(carry: _Carry, start_t: float) -> None:
 
 
 def _chunk_fn(integrator, config, carry, t1, length):
-    return _advance_adaptive(integrator, config, _reset(carry), t1, length,
-                             stop_on_overflow=True)
+    return _advance_until(integrator, config, _reset(carry), t1, length)
 
 
 def _on_devices(carry: _Carry, devices, n: int) -> _Carry:
@@ -901,7 +951,7 @@ def run(
                                   devices, n)
             for attempt in range(10):
                 carry, _ = compiled("chunk", _chunk_fn, integrator, chunk_config,
-                                    pending, t0_arr, steps_per_chunk)
+                                    pending, np.asarray(0.0, dtype), steps_per_chunk)
                 _check_converged(carry, 0.0)
                 if not bool(carry.overflow):
                     break
@@ -923,7 +973,8 @@ def run(
         # (time, largest search radius) at the last allocation: how fast h grows
         allocated = (float(carry.t), float(carry.nb_stats["max_radius"]))
         for t1 in times:
-            t1_arr = jnp.asarray(t1, dtype)
+            # (a numpy scalar, as at t = 0: jnp.asarray runs a device op, ~2 ms each time)
+            t1_arr = np.asarray(t1, dtype)
             new_rows = []
             failures = 0
             while float(carry.t) < float(t1_arr):
