@@ -198,6 +198,10 @@ class Writer:
         self._rows: list[dict] = []
         self._error: SnapshotWriteError | None = None
         self._reported = False  # the failure was raised to the caller already
+        # the run file, built part by part as the parts are written (in the background
+        # thread), so that `close` only adds the rows and renames it (`_add_to_run_file`);
+        # None until the first part, False once given up (then `close` consolidates)
+        self._building = False if append else None
         if append:
             if not self.journal.is_dir():
                 raise ValueError(f"{self.path}: no journal to append to (truncate_copy first)")
@@ -291,6 +295,7 @@ class Writer:
                     f"{self.path}: could not write snapshot {index} at t = {float(time):.6g} "
                     f"({reason}); the output holds {held} (readable; free space and resume "
                     "it)", index) from None
+            self._add_to_run_file(index)
             if on_written is not None:
                 on_written()
 
@@ -325,6 +330,62 @@ class Writer:
             self._reported = True
             raise self._error
 
+    def _add_to_run_file(self, index: int) -> None:
+        """Copy part ``index``, just written, into the run file being built in the journal
+        (`_BUILDING`; in the writer's thread, while the run computes): the consolidation's
+        per-part work (open, copy, close: ~2.5 ms each, a third of a second for Brio-Wu's 101
+        parts) is then done by the time the run ends. Any failure only gives the building
+        up: `close` then consolidates from the parts, as after a killed run."""
+        if self._building is False:
+            return
+        try:
+            if self._building is None:
+                if index != 0:
+                    raise ValueError("the run file is built from the first snapshot on")
+                f = h5py.File(self.journal / _BUILDING, "w")
+                self._building = {"file": f, "snapshots": f.create_group("snapshots"),
+                                  "count": 0}
+            build = self._building
+            if build["count"] != index:
+                raise ValueError("parts out of order")
+            with h5py.File(self.journal / _part_name(index), "r") as part:
+                part.copy(part[_PART_GROUP], build["snapshots"], name=f"{index:06d}")
+            build["count"] = index + 1
+        except Exception:  # (not a failed snapshot: the parts are the run)
+            self._give_up_building()
+
+    def _give_up_building(self) -> None:
+        if self._building:
+            with contextlib.suppress(Exception):
+                self._building["file"].close()
+        self._building = False
+        with contextlib.suppress(OSError):
+            (self.journal / _BUILDING).unlink()
+
+    def _finish_run_file(self, rows: dict) -> bool:
+        """Complete the built run file (root attributes, diagnostics rows), sync it and
+        rename it to the run's path, then remove the journal. False (nothing renamed) where
+        it does not hold exactly the journal's snapshots or cannot be completed."""
+        build = self._building
+        if not build or build["count"] != self.n_snapshots:
+            self._give_up_building()
+            return False
+        tmp = self.journal / _BUILDING
+        try:
+            f = build["file"]
+            _fill_run_file(f, self.attrs, None, rows)
+            f.close()
+            if self.fsync:
+                with open(tmp, "rb+") as fh:
+                    os.fsync(fh.fileno())
+            os.replace(tmp, self.path)
+        except Exception:
+            self._give_up_building()
+            return False
+        self._building = False
+        _remove_dir(self.journal)
+        return True
+
     def wait(self) -> None:
         """Block until every snapshot submitted so far is on disk; raise a failed write's
         `SnapshotWriteError`."""
@@ -350,7 +411,11 @@ class Writer:
                 self._pool.shutdown(wait=True)
         # every part on disk: the writer's rows are theirs (else they are read back)
         rows = _join_rows(self._rows) if failed is None and self._error is None else None
-        consolidate(self.path, fsync=self.fsync, diagnostics=rows, n_snapshots=self.n_snapshots)
+        if rows is None:
+            self._give_up_building()
+        if rows is None or not self._finish_run_file(rows):
+            consolidate(self.path, fsync=self.fsync, diagnostics=rows,
+                        n_snapshots=self.n_snapshots)
         if failed is not None and not reported:
             raise failed
 
@@ -365,6 +430,8 @@ class Writer:
 # the journal of a run (crash-safe writing) and the reader that sees journals and files alike
 
 _HEADER = "header.h5"
+# the run file while the writer builds it (ignored by readers, removed with the journal)
+_BUILDING = "run.building.h5"
 _BASE = "base.h5"
 _PART_GROUP = "snapshot"
 
@@ -570,18 +637,22 @@ def _write_run_file(target: Path, src: _Source, fsync: bool, n: int | None = Non
         keep = int(np.sum(diag["step"] <= int(groups[-1].attrs["step"])))
         diag = {k: v[:keep] for k, v in diag.items()}
 
-    def fill(f):
-        for key, value in src.raw_attrs.items():
-            f.attrs[key] = value
-        f.attrs["schema_version"] = SCHEMA_VERSION
+    _atomic_h5(target, lambda f: _fill_run_file(f, src.raw_attrs, groups, diag), fsync)
+
+
+def _fill_run_file(f: h5py.File, raw_attrs: dict, groups, diag: dict) -> None:
+    """The run file's contents: root attributes (as stored), the snapshot ``groups`` copied
+    into /snapshots (None: the file holds them already) and the diagnostics rows."""
+    for key, value in raw_attrs.items():
+        f.attrs[key] = value
+    f.attrs["schema_version"] = SCHEMA_VERSION
+    if groups is not None:
         snaps = f.create_group("snapshots")
         for i, g in enumerate(groups):
             g.file.copy(g, snaps, name=f"{i:06d}")
-        d = f.create_group("diagnostics")
-        for key, value in diag.items():
-            d.create_dataset(key, data=value, maxshape=(None,) + value.shape[1:], chunks=True)
-
-    _atomic_h5(target, fill, fsync)
+    d = f.create_group("diagnostics")
+    for key, value in diag.items():
+        d.create_dataset(key, data=value, maxshape=(None,) + value.shape[1:], chunks=True)
 
 
 def consolidate(path, *, fsync: bool = True, diagnostics: dict | None = None,

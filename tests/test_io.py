@@ -130,6 +130,49 @@ def test_consolidation_with_the_writers_rows_equals_reading_them_back(state, ref
         assert len(mine[case]["step"]) == int(mine[case]["step"][-1]) + 1
 
 
+def _h5_tree(path) -> dict:
+    """Every attribute and dataset of an HDF5 file (values, dtypes, shapes, max shapes and
+    chunking), keyed by path."""
+    tree = {}
+
+    def visit(name, obj):
+        tree[name + "@attrs"] = {k: (np.asarray(v).dtype.str, np.asarray(v).tolist())
+                                 for k, v in obj.attrs.items()}
+        if isinstance(obj, h5py.Dataset):
+            tree[name] = (obj.dtype.str, obj.shape, obj.maxshape, obj.chunks, obj[()].tolist())
+
+    with h5py.File(path, "r") as f:
+        visit("", f)
+        f.visititems(visit)
+    return tree
+
+
+def test_run_file_built_while_running_equals_consolidating_the_parts(state, tmp_path,
+                                                                     monkeypatch):
+    """The writer copies each part into the run file as it goes (in its thread); the file it
+    then completes and renames is the one `consolidate` builds from the parts afterwards:
+    the same attributes, groups and datasets (values, dtypes, layout)."""
+    p, cfg = state
+    finished = []
+    finish = io.Writer._finish_run_file
+    monkeypatch.setattr(io.Writer, "_finish_run_file",
+                        lambda self, rows: finished.append(finish(self, rows)) or finished[-1])
+    built = tmp_path / "built.h5"
+    run(p, cfg, T_END, output_every=EVERY, out=built, problem="wave1d", log=None,
+        steps_per_chunk=4)
+    assert finished == [True] and not io.journal_path(built).exists()
+
+    monkeypatch.setattr(io.Writer, "_add_to_run_file", lambda self, index: None)
+    monkeypatch.setattr(io.Writer, "_finish_run_file", lambda self, rows: False)
+    consolidated = tmp_path / "consolidated.h5"
+    run(p, cfg, T_END, output_every=EVERY, out=consolidated, problem="wave1d", log=None,
+        steps_per_chunk=4)
+    a, b = _h5_tree(built), _h5_tree(consolidated)
+    assert sorted(a) == sorted(b) and len(io.read(built).snapshots) > 3
+    for key in a:
+        assert a[key] == b[key], key
+
+
 def test_interrupted_run_leaves_readable_file(state, tmp_path):
     p, cfg = state
     path = tmp_path / "interrupted.h5"
