@@ -26,8 +26,11 @@ Crash safety: while a run writes ``run.h5`` it keeps a journal directory ``run.h
 (``000012.h5``: the snapshot group and the diagnostics rows since the previous one). Every
 file there is written under a temporary name, synced and renamed, so a process killed at
 any moment (SIGKILL, out of memory, a batch system's limit, a power cut) leaves only whole
-files. `Writer.close` writes the single run file from the journal (atomically) and removes
-the journal. `read` and the other readers read a journal, when there is one, as if it were
+files. The writer also copies each part, once written, into the run file it builds in the
+journal (``run.building.h5``, which readers ignore); `Writer.close` adds the diagnostics rows,
+syncs it and renames it to ``run.h5`` (atomically), then removes the journal; where that
+building failed (or after a kill) the run file is written from the parts instead
+(`consolidate`). `read` and the other readers read a journal, when there is one, as if it were
 the file; `jspmhd.resume` continues it.
 """
 
