@@ -201,9 +201,10 @@ class Writer:
         self._rows: list[dict] = []
         self._error: SnapshotWriteError | None = None
         self._reported = False  # the failure was raised to the caller already
-        # the run file, built part by part as the parts are written (in the background
-        # thread), so that `close` only adds the rows and renames it (`_add_to_run_file`);
-        # None until the first part, False once given up (then `close` consolidates)
+        # the run file (an open h5py.File), built part by part as the parts are written (in
+        # the background thread), so that `close` only adds the rows and renames it
+        # (`_add_to_run_file`); None until the first part, False once given up (then
+        # `close` consolidates)
         self._building = False if append else None
         if append:
             if not self.journal.is_dir():
@@ -343,24 +344,20 @@ class Writer:
             return
         try:
             if self._building is None:
-                if index != 0:
-                    raise ValueError("the run file is built from the first snapshot on")
-                f = h5py.File(self.journal / _BUILDING, "w")
-                self._building = {"file": f, "snapshots": f.create_group("snapshots"),
-                                  "count": 0}
-            build = self._building
-            if build["count"] != index:
+                self._building = h5py.File(self.journal / _BUILDING, "w")
+                self._building.create_group("snapshots")
+            snapshots = self._building["snapshots"]
+            if len(snapshots) != index:
                 raise ValueError("parts out of order")
             with h5py.File(self.journal / _part_name(index), "r") as part:
-                part.copy(part[_PART_GROUP], build["snapshots"], name=f"{index:06d}")
-            build["count"] = index + 1
+                part.copy(part[_PART_GROUP], snapshots, name=f"{index:06d}")
         except Exception:  # (not a failed snapshot: the parts are the run)
             self._give_up_building()
 
     def _give_up_building(self) -> None:
-        if self._building:
+        if isinstance(self._building, h5py.File):
             with contextlib.suppress(Exception):
-                self._building["file"].close()
+                self._building.close()
         self._building = False
         with contextlib.suppress(OSError):
             (self.journal / _BUILDING).unlink()
@@ -370,18 +367,13 @@ class Writer:
         rename it to the run's path, then remove the journal. False (nothing renamed) where
         it does not hold exactly the journal's snapshots or cannot be completed."""
         build = self._building
-        if not build or build["count"] != self.n_snapshots:
+        if not isinstance(build, h5py.File) or len(build["snapshots"]) != self.n_snapshots:
             self._give_up_building()
             return False
-        tmp = self.journal / _BUILDING
         try:
-            f = build["file"]
-            _fill_run_file(f, self.attrs, None, rows)
-            f.close()
-            if self.fsync:
-                with open(tmp, "rb+") as fh:
-                    os.fsync(fh.fileno())
-            os.replace(tmp, self.path)
+            _fill_run_file(build, self.attrs, None, rows)
+            build.close()
+            _commit(self.journal / _BUILDING, Path(self.path), self.fsync)
         except Exception:
             self._give_up_building()
             return False
@@ -414,9 +406,8 @@ class Writer:
                 self._pool.shutdown(wait=True)
         # every part on disk: the writer's rows are theirs (else they are read back)
         rows = _join_rows(self._rows) if failed is None and self._error is None else None
-        if rows is None:
-            self._give_up_building()
         if rows is None or not self._finish_run_file(rows):
+            self._give_up_building()  # (nothing to finish after a failed write)
             consolidate(self.path, fsync=self.fsync, diagnostics=rows,
                         n_snapshots=self.n_snapshots)
         if failed is not None and not reported:
@@ -470,16 +461,22 @@ def _atomic_h5(target: Path, fill, fsync: bool) -> None:
     try:
         with h5py.File(tmp, "w") as f:
             fill(f)
-        if fsync:
-            with open(tmp, "rb+") as fh:
-                os.fsync(fh.fileno())
-        os.replace(tmp, target)
+        _commit(tmp, target, fsync)
     except BaseException:
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise
+
+
+def _commit(tmp: Path, target: Path, fsync: bool) -> None:
+    """Make the closed file ``tmp`` the file ``target``: synced (with ``fsync``), renamed
+    (atomically), and the rename synced in the directory."""
     if fsync:
-        _sync_dir(target.parent)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+    os.replace(tmp, target)
+    if fsync:
+        _sync_dir(Path(target).parent)
 
 
 def _write_dataset(group: h5py.Group, name: str, value) -> None:

@@ -220,6 +220,28 @@ def _take_step(integrator, config, carry: _Carry, dt, t) -> _Carry:
     return _make_carry(particles, rates, deriv, config, t, step, dt, previous=carry)
 
 
+def _step_toward(integrator, t1):
+    """The adaptive step toward ``t1`` (``do(carry, config)``, checkpointed): dt of the
+    carried rates, the last step of an interval shortened to end exactly at ``t1``."""
+
+    @jax.checkpoint
+    def do(c, config):
+        remaining = t1 - c.t
+        last = c.rates.dt >= remaining
+        dt = jnp.where(last, remaining, c.rates.dt)
+        t = jnp.where(last, t1, c.t + dt)
+        return _take_step(integrator, config, c, dt, t)
+
+    return do
+
+
+def _unless_overflowed(c: _Carry, new: _Carry, failed) -> _Carry:
+    """``new``, or where ``failed`` (its list overflowed) ``c`` with ``new``'s overflow flag
+    and list statistics: the step is not taken, and the host re-sizes from them."""
+    kept = dataclasses.replace(c, overflow=new.overflow, nb_stats=new.nb_stats)
+    return jax.tree.map(lambda a, b: jnp.where(failed, a, b), kept, new)
+
+
 def _advance_adaptive(integrator, config, carry: _Carry, t1, length: int,
                       stop_on_overflow: bool = False):
     """Up to ``length`` adaptive steps toward ``t1``; slots after reaching it are skipped.
@@ -234,14 +256,7 @@ def _advance_adaptive(integrator, config, carry: _Carry, t1, length: int,
     Returns: (carry, (rows stacked (length + 1, ...), valid (length + 1,) bool)).
     """
     t1 = jnp.asarray(t1, carry.t.dtype)
-
-    @jax.checkpoint
-    def do(c, config):
-        remaining = t1 - c.t
-        last = c.rates.dt >= remaining
-        dt = jnp.where(last, remaining, c.rates.dt)
-        t = jnp.where(last, t1, c.t + dt)
-        return _take_step(integrator, config, c, dt, t)
+    do = _step_toward(integrator, t1)
 
     def skip(c, config):
         return c
@@ -253,8 +268,7 @@ def _advance_adaptive(integrator, config, carry: _Carry, t1, length: int,
         new = jax.lax.cond(active, do, skip, c, config)
         if stop_on_overflow:
             failed = active & new.overflow
-            kept = dataclasses.replace(c, overflow=new.overflow, nb_stats=new.nb_stats)
-            new = jax.tree.map(lambda a, b: jnp.where(failed, a, b), kept, new)
+            new = _unless_overflowed(c, new, failed)
             active = active & ~failed
         return new, (new.row, active)
 
@@ -282,12 +296,7 @@ def _advance_until(integrator, config, carry: _Carry, t1, length: int):
         c, slot, _, _ = state
         return (slot <= length) & active(c)
 
-    @jax.checkpoint
-    def do(c, config):
-        remaining = t1 - c.t
-        last = c.rates.dt >= remaining
-        dt = jnp.where(last, remaining, c.rates.dt)
-        return _take_step(integrator, config, c, dt, jnp.where(last, t1, c.t + dt))
+    do = _step_toward(integrator, t1)
 
     def body(state):
         c, slot, rows, valid = state
@@ -297,8 +306,7 @@ def _advance_until(integrator, config, carry: _Carry, t1, length: int):
         new = jax.lax.cond(active(c), do, lambda c, config: c, c, config)
         # a step whose list overflowed is not taken (see `_advance_adaptive`)
         failed = new.overflow
-        kept = dataclasses.replace(c, overflow=new.overflow, nb_stats=new.nb_stats)
-        new = jax.tree.map(lambda a, b: jnp.where(failed, a, b), kept, new)
+        new = _unless_overflowed(c, new, failed)
         rows = jax.tree.map(lambda r, v: r.at[slot].set(v), rows, new.row)
         return new, slot + 1, rows, valid.at[slot].set(~failed)
 
