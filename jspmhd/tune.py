@@ -79,6 +79,7 @@ from . import neighbours as _nb
 from ._config import Config
 from ._pairs import gather, pair_geometry
 from ._state import Box, Particles
+from ._tangents import tie_tangents
 from .density import tolerance_for
 from .equations import _derivatives, check_particles
 from .integrate import AbstractIntegrator, Rates, get_integrator
@@ -286,8 +287,12 @@ def evolve(
         positive = jnp.all(jnp.where(p.fixed, 0.0, deriv.u) >= 0)
         return (p, r), (deriv.overflow, ratio, converged, positive)
 
+    # a tangent on every evolved leaf: the scan is linearized once, not three times
+    # (`jspmhd._tangents`; tracing the tuning objective's gradient: 11.5 -> 9.0 s)
+    init = (particles, _zero_rates(particles))
+    spec = eqx.tree_at(lambda c: c[0].m, jax.tree.map(lambda _: True, init), False)
     (final, _), (overflow, ratio, converged, positive) = jax.lax.scan(
-        body, (particles, _zero_rates(particles)), steps)
+        body, tie_tangents(init, (config, steps), spec), steps)
     finite = jnp.all(jnp.isfinite(final.x)) & jnp.all(jnp.isfinite(final.v)) & jnp.all(
         jnp.isfinite(final.energy))
     info = RunInfo(overflow=jnp.any(overflow), finite=finite,
