@@ -26,6 +26,7 @@ the key: turn the store off there.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import io
@@ -280,7 +281,37 @@ def _compile_exported(name, exported, leaves, compiler_options):
         return exported.call(*flat)
 
     call_exported.__name__ = call_exported.__qualname__ = "jspmhd_" + name.replace("-", "_")
-    return jax.jit(call_exported).lower(*leaves).compile(compiler_options)
+    with _without_lapack_setup(exported):
+        return jax.jit(call_exported).lower(*leaves).compile(compiler_options)
+
+
+@contextlib.contextmanager
+def _without_lapack_setup(exported):
+    """Lowering without JAX's set-up of its LAPACK kernels where ``exported`` calls none.
+
+    Before it lowers any exported program for the CPU, JAX initializes its LAPACK kernels
+    (``jax._src.export._export._ensure_backends_initialized``), and that imports SciPy's
+    LAPACK bindings: 0.5 s of every process that loads a stored program (a Brio-Wu rerun
+    took 5.0 s). The SPMHD programs call no LAPACK kernel, so the set-up is skipped where
+    the module names none (a program that does still gets it). Where JAX has no such
+    function, nothing changes. (The hook is replaced for the duration of this lowering
+    only; lowerings run in the caller's thread.)"""
+    try:
+        from jax._src.export import _export as jax_export
+    except ImportError:  # another JAX layout: lower as JAX does
+        jax_export = None
+    original = getattr(jax_export, "_ensure_backends_initialized", None)
+    # (JAX's CPU LAPACK kernels are custom calls named lapack_*; a false match, e.g. a
+    # source path in the debug locations, only keeps JAX's set-up)
+    module = getattr(exported, "mlir_module_serialized", b"lapack_")
+    if original is None or b"lapack_" in bytes(module):
+        yield
+        return
+    jax_export._ensure_backends_initialized = lambda platforms: None
+    try:
+        yield
+    finally:
+        jax_export._ensure_backends_initialized = original
 
 
 def _export(fn, static, in_tree, leaves):

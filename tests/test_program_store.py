@@ -166,13 +166,16 @@ p, c = jspmhd.problems.brio_wu(resolution=80)
 out, _ = jspmhd.run(p, c, 0.004, output_every=0.002, progress=False, log=None)
 np.save(sys.argv[1], np.concatenate([np.asarray(out.x).ravel(), np.asarray(out.v).ravel(),
                                      np.asarray(out.Brho).ravel(), np.asarray(out.h)]))
-print(dict(_aot.counts, **{"shapes_" + k: v for k, v in _aot.shape_counts.items()}))
+print(dict(_aot.counts, **{"shapes_" + k: v for k, v in _aot.shape_counts.items()},
+           lapack="scipy.linalg.cython_lapack" in sys.modules))
 """
 
 
 def test_a_second_process_loads_every_program_of_a_run(tmp_path):
     """Two processes run the same short Brio-Wu run with one cache directory: the second
-    traces nothing (setup and chunks) and ends in bitwise the same state."""
+    traces nothing (setup and chunks) and ends in bitwise the same state. Neither loads
+    SciPy's LAPACK bindings (0.5 s), which JAX's lowering of a stored program set up for
+    programs that call LAPACK (`_aot._without_lapack_setup`)."""
     env = dict(os.environ, JSPMHD_CACHE_DIR=str(tmp_path / "cache"), JSPMHD_PROGRAM_CACHE="1")
     env.pop("JSPMHD_COMPILATION_CACHE", None)
     counts = []
@@ -184,5 +187,35 @@ def test_a_second_process_loads_every_program_of_a_run(tmp_path):
     assert counts[0]["traced"] >= 2 and counts[0]["stored"] == counts[0]["traced"]
     assert counts[0]["shapes_traced"] >= 1 and counts[0]["shapes_loaded"] == 0
     assert counts[1] == {"traced": 0, "loaded": counts[0]["traced"], "stored": 0,
-                         "shapes_traced": 0, "shapes_loaded": counts[0]["shapes_traced"]}
+                         "shapes_traced": 0, "shapes_loaded": counts[0]["shapes_traced"],
+                         "lapack": False}
+    assert not counts[0]["lapack"]
     assert np.array_equal(np.load(tmp_path / "state0.npy"), np.load(tmp_path / "state1.npy"))
+
+
+CHOLESKY = """
+import sys, numpy as np
+import jax, jax.numpy as jnp
+import jspmhd
+from jspmhd import _aot
+a = np.array([[4.0, 1.0, 0.5], [1.0, 3.0, 0.2], [0.5, 0.2, 2.0]])
+fn, _ = _aot.compiled("cholesky", jax.lax.linalg.cholesky, (jnp.asarray(a),))
+factor = np.asarray(fn(jnp.asarray(a)))
+np.testing.assert_allclose(factor @ factor.T, a, rtol=1e-14, atol=1e-15)
+print(dict(_aot.counts))
+"""
+
+
+def test_a_stored_program_that_calls_lapack_runs_in_a_new_process(tmp_path):
+    """A stored program with a LAPACK call (a Cholesky factorisation) still gets JAX's
+    LAPACK set-up when a new process loads it: it runs, and its factor is right."""
+    env = dict(os.environ, JSPMHD_CACHE_DIR=str(tmp_path / "cache"), JSPMHD_PROGRAM_CACHE="1")
+    env.pop("JSPMHD_COMPILATION_CACHE", None)
+    counts = []
+    for _ in range(2):
+        proc = subprocess.run([sys.executable, "-c", CHOLESKY], capture_output=True,
+                              text=True, env=env, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        counts.append(ast.literal_eval(proc.stdout.strip().splitlines()[-1]))
+    assert counts == [{"traced": 1, "loaded": 0, "stored": 1},
+                      {"traced": 0, "loaded": 1, "stored": 0}]
