@@ -49,9 +49,10 @@ def test_tie_keeps_values_and_derivatives_in_every_mode():
 
 
 def _scan_passes(fn, *args) -> list[int]:
-    """The passes of each scan's fixed point while `jax.grad(fn)` is traced afresh: the
-    calls of JAX's internal `linearize_jaxpr` on a loop body, by the body's number of
-    inputs (skipped where this JAX version has no such function)."""
+    """The passes of each scan's fixed point while `jax.grad(fn)` is traced: the calls of
+    JAX's internal `linearize_jaxpr` on a loop body, by the body's number of inputs
+    (skipped where this JAX version has no such function). ``fn`` must not have been
+    traced before (a cached trace is not linearized again)."""
     from jax._src.interpreters import ad
 
     if not hasattr(ad, "linearize_jaxpr"):
@@ -63,7 +64,6 @@ def _scan_passes(fn, *args) -> list[int]:
         calls.append(len(nonzeros))
         return linearize(jaxpr, nonzeros, *a, **k)
 
-    jax.clear_caches()  # (a cached trace or linearization would not be counted)
     ad.linearize_jaxpr = counting
     try:
         jax.make_jaxpr(jax.grad(fn))(*args)
@@ -82,19 +82,19 @@ def test_the_fixed_point_takes_one_pass():
 
 def test_a_run_is_linearized_in_fewer_passes(monkeypatch):
     """jax.grad of a 2-step simulate with respect to tensile_eps (a scan of scans around a
-    conditional step): half the linearizations or fewer with the tie, and the same gradient
-    to the bit."""
+    conditional step) is traced with a third of the linearizations or fewer. (Gradients
+    through runs with the tie are checked against finite differences in test_integrate and
+    test_tune; the tie's derivatives equal the untied ones above.)"""
     particles, config = jspmhd.problems.orszag_tang(resolution=8, tensile_eps=0.5)
     config = jspmhd.ensure_neighbours(particles, config)
 
-    def loss(eps):
-        cfg = config.replace(tensile_eps=eps, checks="off")
-        return jnp.sum(jspmhd.simulate(particles, cfg, 2e-3, n_steps=2).particles.v ** 2)
+    def loss(block_size):  # (a block size of its own: a trace of its own, not a cached one)
+        def f(eps):
+            cfg = config.replace(tensile_eps=eps, checks="off", block_size=block_size)
+            return jnp.sum(jspmhd.simulate(particles, cfg, 2e-3, n_steps=2).particles.v ** 2)
+        return f
 
-    tied = _scan_passes(loss, 0.5)
-    grad_tied = float(jax.jit(jax.grad(loss))(0.5))
+    tied = _scan_passes(loss(10**6), 0.5)
     monkeypatch.setattr(simulation, "tie_tangents", lambda tree, anchor, where=None: tree)
-    untied = _scan_passes(loss, 0.5)
-    grad_untied = float(jax.jit(jax.grad(loss))(0.5))  # (traced afresh: caches cleared)
-    assert grad_tied == grad_untied and grad_tied != 0.0
-    assert 2 * len(tied) <= len(untied), (tied, untied)
+    untied = _scan_passes(loss(10**6 + 1), 0.5)
+    assert 3 * len(tied) <= len(untied), (tied, untied)
