@@ -827,6 +827,23 @@ def _print_flushed(msg: str) -> None:
     print(msg, flush=True)
 
 
+def _ahead(series: list[dict], chunks: int, steps_per_chunk: int) -> bool:
+    """Whether `run` dispatches the next interval's chunk before it reads this one's
+    results: where this interval (not the first of the call) is in its first chunk and the
+    last interval (``series[-1]``, its rows) took at most half a chunk of steps, so that
+    this chunk most likely reaches its output time. The next chunk then starts from this
+    one's very carry (the same program on the same inputs: the same bits), and the host's
+    work between two chunks (reading the rows, the progress line, queueing the snapshot, the
+    next dispatch: ~2-3 ms) overlaps the device's. A chunk dispatched in vain (this one fell
+    short of its output time, or its list overflowed) is dropped: on an overflowed carry
+    the program stops at once, and an interval of more than twice the last one's steps is
+    the rare case where the device's time is lost."""
+    if chunks != 1 or not series:
+        return False
+    last = series[-1].get("step")
+    return last is not None and len(last) > 0 and len(last) <= steps_per_chunk // 2
+
+
 def _write(writer, carry: _Carry, config: Config, rows: dict, on_written=None) -> None:
     """The snapshot of ``carry`` and the diagnostics rows since the last one (written in the
     writer's background thread; a failed write is raised as one OSError that says what the
@@ -990,16 +1007,30 @@ def run(
         bar.update(float(carry.t), int(carry.step))
         # (time, largest search radius) at the last allocation: how fast h grows
         allocated = (float(carry.t), float(carry.nb_stats["max_radius"]))
-        for t1 in times:
+        # the chunk of the next interval, dispatched before this one's results are read
+        # (see `_ahead`): (the carry it starts from, its end time, its results)
+        ahead = None
+        for k, t1 in enumerate(times):
             # (a numpy scalar, as at t = 0: jnp.asarray runs a device op, ~2 ms each time)
             t1_arr = np.asarray(t1, dtype)
             new_rows = []
             failures = 0
+            chunks = 0
             while float(carry.t) < float(t1_arr):
                 start = carry
-                new, (rows, valid) = compiled("chunk", _chunk_fn, integrator,
-                                              chunk_config, start, t1_arr,
-                                              steps_per_chunk)
+                if ahead is not None and ahead[0] is start and ahead[1] == float(t1_arr):
+                    new, (rows, valid) = ahead[2]
+                else:
+                    new, (rows, valid) = compiled("chunk", _chunk_fn, integrator,
+                                                  chunk_config, start, t1_arr,
+                                                  steps_per_chunk)
+                ahead = None
+                chunks += 1
+                if 0 < k < len(times) - 1 and _ahead(series, chunks, steps_per_chunk):
+                    t2_arr = np.asarray(times[k + 1], dtype)
+                    ahead = (new, float(t2_arr),
+                             compiled("chunk", _chunk_fn, integrator, chunk_config, new,
+                                      t2_arr, steps_per_chunk))
                 _check_converged(new, float(start.t))
                 progressed = int(new.step) > int(start.step)
                 if progressed:
@@ -1022,6 +1053,7 @@ def run(
                         raise RuntimeError(
                             "neighbours: the list still overflows after 10 re-allocations "
                             "(is a periodic box shorter than twice the kernel support?)")
+                    ahead = None  # (dispatched with the old buffers)
                     config, cap = _grown_config(config, new, start.particles,
                                                 capacity_multiplier * 1.5**failures,
                                                 float(start.t), history=(*allocated, t_end))

@@ -212,6 +212,47 @@ def test_overflow_reallocates_and_matches(state, reference):
     np.testing.assert_array_equal(diag2["step"], diag["step"])
 
 
+def test_chunks_dispatched_ahead_give_the_same_run(state, monkeypatch):
+    """`run` dispatches the next interval's chunk before it reads the current one's results
+    where the intervals are short (`simulation._ahead`): with it, with a list that overflows
+    mid-run and with an interval that one chunk does not finish, the run is bitwise the run
+    without it, and chunks dispatched ahead were used."""
+    from jspmhd import simulation
+
+    p, cfg = state
+    count = int(nb.build(cfg.neighbours, p.x, p.h, cfg.box).max_count)
+    tight_cells = nb.allocate(p.x, p.h, cfg.box, support=cfg.kernel.support,
+                              cell_margin=1.0).capacity
+    tiny = cfg.replace(neighbours=dataclasses.replace(tight_cells, max_neighbours=count,
+                                                      tail_rows=0))
+    # intervals of one step, the list overflowing in the tenth (t = 0.018), then one of 13
+    # steps in chunks of 8 (the chunk dispatched ahead of the next interval from its first
+    # chunk's carry, short of t = 0.07, is dropped), then short ones again
+    times = [0.002 * k for k in range(1, 13)] + [0.07] + [0.07 + 0.002 * k for k in range(1, 4)]
+    decisions = []
+    ahead = simulation._ahead
+
+    def recording(*args):
+        decisions.append(ahead(*args))
+        return decisions[-1]
+
+    monkeypatch.setattr(simulation, "_ahead", recording)
+    messages = []
+    out, diag = run(p, tiny, times[-1], output_times=times, log=messages.append,
+                    progress=False, steps_per_chunk=8)
+    assert any("list overflowed in step" in m for m in messages), messages
+    assert sum(decisions) >= 10 and not all(decisions), decisions
+    monkeypatch.setattr(simulation, "_ahead", lambda *args: False)
+    out2, diag2 = run(p, tiny, times[-1], output_times=times, log=None, progress=False,
+                      steps_per_chunk=8)
+    for name in ("x", "v", "Brho", "energy", "rho", "h", "alpha"):
+        np.testing.assert_array_equal(np.asarray(getattr(out, name)),
+                                      np.asarray(getattr(out2, name)))
+    assert diag.keys() == diag2.keys()
+    for key in diag:
+        np.testing.assert_array_equal(diag[key], diag2[key])
+
+
 def test_overflow_in_the_initial_evaluation_reallocates_and_matches(state, reference):
     """Buffers too small for the initial state: the first slot of the first chunk (the
     initial evaluation) overflows, the driver grows them and the run equals the reference."""
