@@ -22,7 +22,9 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-__all__ = ["tie_tangents"]
+from ._state import Particles
+
+__all__ = ["tie_tangents", "tie_evolved"]
 
 
 @jax.custom_jvp
@@ -67,3 +69,20 @@ def tie_tangents(tree, anchor, where=None):
     if not jax.tree.leaves((tied, anchor)):
         return tree
     return eqx.combine(_tied(tied, anchor), untied, rest)
+
+
+def tie_evolved(tree, anchor):
+    """`tie_tangents` on every leaf of a loop state ``tree`` that a step evolves: all but the
+    masses ``m`` of each `Particles` in it (the constants of a run).
+
+    Args: tree (a loop's initial carry), anchor: as for `tie_tangents`.
+
+    Returns: ``tree``.
+    """
+    def spec(node):
+        if isinstance(node, Particles):
+            return eqx.tree_at(lambda p: p.m, jax.tree.map(lambda _: True, node), False)
+        return True
+
+    return tie_tangents(tree, anchor,
+                        jax.tree.map(spec, tree, is_leaf=lambda x: isinstance(x, Particles)))

@@ -73,7 +73,7 @@ from ._checks import OVERFLOW, checked, is_concrete
 from ._config import Config
 from ._diagnostics import diagnostics_from
 from ._state import Particles, astype
-from ._tangents import tie_tangents
+from ._tangents import tie_evolved
 from .density import unconverged as _unconverged
 from .equations import _UNCONVERGED, _with_neighbours, check_particles
 from .integrate import AbstractIntegrator, Rates, get_integrator
@@ -355,20 +355,15 @@ def _reset(carry: _Carry) -> _Carry:
     )
 
 
-def _tied_carry(carry, anchor):
-    """``carry`` with a tangent on every evolved leaf (all but the masses) when anything is
-    differentiated (`jspmhd._tangents.tie_tangents`): JAX then linearizes each scan of the
-    scan of scans, and the step inside it, once instead of about three times each (tracing
-    ``jax.grad`` through a 3-step Orszag-Tang 16^2 run: 5.9 -> 4.1 s)."""
-    spec = eqx.tree_at(lambda c: c.particles.m, jax.tree.map(lambda _: True, carry), False)
-    return tie_tangents(carry, anchor, spec)
-
-
 @eqx.filter_jit
 def _simulate_jit(integrator, particles, config, t0, times, n_steps, max_steps, snapshots,
                   stop_on_overflow=False):
-    # the initial evaluation is slot 0 of the first interval (one evaluation compiled)
-    carry = _tied_carry(_pending_carry(integrator, particles, config, t0, 0), (config, times))
+    # the initial evaluation is slot 0 of the first interval (one evaluation compiled); a
+    # tangent on every evolved leaf when anything is differentiated (`jspmhd._tangents`): JAX
+    # then linearizes each scan of the scan of scans, and the step inside it, once instead of
+    # about three times each (tracing jax.grad through a 3-step Orszag-Tang 16^2 run: 5.9 ->
+    # 4.1 s)
+    carry = tie_evolved(_pending_carry(integrator, particles, config, t0, 0), (config, times))
 
     def interval(c, t1):
         if n_steps is None:

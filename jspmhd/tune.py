@@ -79,7 +79,7 @@ from . import neighbours as _nb
 from ._config import Config
 from ._pairs import gather, pair_geometry
 from ._state import Box, Particles
-from ._tangents import tie_tangents
+from ._tangents import tie_evolved
 from .density import tolerance_for
 from .equations import _derivatives, check_particles
 from .integrate import AbstractIntegrator, Rates, get_integrator
@@ -289,10 +289,8 @@ def evolve(
 
     # a tangent on every evolved leaf: the scan is linearized once, not three times
     # (`jspmhd._tangents`; tracing the tuning objective's gradient: 11.5 -> 9.0 s)
-    init = (particles, _zero_rates(particles))
-    spec = eqx.tree_at(lambda c: c[0].m, jax.tree.map(lambda _: True, init), False)
-    (final, _), (overflow, ratio, converged, positive) = jax.lax.scan(
-        body, tie_tangents(init, (config, steps), spec), steps)
+    init = tie_evolved((particles, _zero_rates(particles)), (config, steps))
+    (final, _), (overflow, ratio, converged, positive) = jax.lax.scan(body, init, steps)
     finite = jnp.all(jnp.isfinite(final.x)) & jnp.all(jnp.isfinite(final.v)) & jnp.all(
         jnp.isfinite(final.energy))
     info = RunInfo(overflow=jnp.any(overflow), finite=finite,

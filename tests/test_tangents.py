@@ -95,6 +95,6 @@ def test_a_run_is_linearized_in_fewer_passes(monkeypatch):
         return f
 
     tied = _scan_passes(loss(10**6), 0.5)
-    monkeypatch.setattr(simulation, "tie_tangents", lambda tree, anchor, where=None: tree)
+    monkeypatch.setattr(simulation, "tie_evolved", lambda tree, anchor: tree)
     untied = _scan_passes(loss(10**6 + 1), 0.5)
     assert 3 * len(tied) <= len(untied), (tied, untied)
