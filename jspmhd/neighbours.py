@@ -24,9 +24,12 @@ Algorithm of `build` (pure, jit-able, vmappable, all shapes fixed by the
    fixed grid of cells no narrower than the largest search radius and sort the particles by
    cell (one integer-key sort);
 2. for every cell, list the contents of its 3^ndim stencil cells (``stencil_capacity``
-   slots, padded) and gather their coordinates and radii into small per-cell tables;
-3. test every particle against its cell's candidate list (a dense (N, slots) computation,
-   in sorted order) and pack the hits into 64-bit words;
+   slots, padded) and gather their coordinates and radii into small per-cell tables; where
+   the stencil wraps around a periodic axis, the table holds the candidates' periodic images
+   next to the cell (x + k L), so that
+3. testing every particle against its cell's candidate list (a dense (N, slots)
+   computation, in sorted order) needs no minimum image on the axes of 3 or more cells
+   (Orszag-Tang 128^2: 22 -> 16 ms per build); the hits are packed into 64-bit words;
 4. compact each particle's hit words into its ``K`` slots without sorting: the prefix sum of
    the words' popcounts gives, for every slot, the word that holds it, and a branch-free
    binary search with popcounts gives the bit, i.e. the candidate.
@@ -45,10 +48,13 @@ Capacities (`NeighbourCapacity`) are sized on the host by `allocate` and grown b
   than the kernel support"; `allocate` and `reallocate` cannot cure this one.
 
 When ``overflow`` is False the list is exact. The separations are evaluated from the
-positions wrapped into the box (``lower + (x - lower) mod L``), so for positions given
-outside a periodic box they may differ from ``Box.displacement`` of the raw positions in the
+positions wrapped into the box (``lower + (x - lower) mod L``), as x_a - (x_b + k L) with
+the image of x_b nearest to x_a (`_image_separation`; the sizing counts and `brute_force`
+round alike), so they may differ from ``Box.displacement`` of the raw positions in the
 last bit; only pairs within rounding of the search radius (which includes the skin, so the
-kernel vanishes there) can be affected.
+kernel vanishes there) can be affected. On an axis of 3 or more cells the stencil image is
+the nearest image of every pair within the search radius, which is less than a cell width
+and hence less than a third of the box.
 """
 
 from __future__ import annotations
@@ -318,30 +324,46 @@ class NeighbourList(eqx.Module):
 # static layout helpers (numpy, evaluated at trace time)
 
 
-def _stencil(cells_per_axis, periodic, xp=np):
+def _stencil(cells_per_axis, periodic, xp=np, images=False):
     """(M + 1, S) int32 table of the stencil cells of every cell, with ``xp`` numpy (host)
     or jax.numpy (computed in the graph from an iota, so that no large constant is embedded
     in the program). Index M is an empty cell: used where the stencil leaves an open axis,
-    and row M is all M. Column S // 2 is the cell itself."""
+    and row M is all M. Column S // 2 is the cell itself.
+
+    With ``images`` also an (M + 1, S, ndim) int32 table: the box lengths k (-1, 0 or 1) to
+    add along each axis to the coordinates of a stencil cell's particles to bring them next
+    to the cell, where the stencil wraps around a periodic axis (0 elsewhere)."""
     nc = tuple(cells_per_axis)
     m = int(np.prod(nc))
     strides = np.cumprod((1,) + nc[::-1])[:-1][::-1]
     flat = xp.arange(m + 1, dtype=np.int32)
     coords = [(flat // int(strides[d])) % nc[d] for d in range(len(nc))]
     offsets = [(0,) if n == 1 else (-1, 0, 1) for n in nc]
-    columns = []
+    columns, shifts = [], []
     for off in itertools.product(*offsets):
         index = xp.zeros(m + 1, dtype=np.int32)
         valid = flat < m
+        ks = []
         for d, n in enumerate(nc):
             c = coords[d] + off[d]
+            ks.append(xp.where(valid, c // n, 0).astype(np.int32) if periodic[d]
+                      else xp.zeros(m + 1, dtype=np.int32))
             if periodic[d]:
                 c = c % n
             else:
                 valid = valid & (c >= 0) & (c < n)
             index = index + c * int(strides[d])
         columns.append(xp.where(valid, index, m).astype(np.int32))
-    return xp.stack(columns, axis=-1)
+        shifts.append(xp.stack(ks, axis=-1))
+    table = xp.stack(columns, axis=-1)
+    return (table, xp.stack(shifts, axis=1)) if images else table
+
+
+def _image_axes(cells_per_axis, periodic):
+    """The periodic axes on which a stencil of ``cells_per_axis`` resolves the periodic
+    images (3 or more cells; a single cell holds the whole axis and needs the minimum
+    image)."""
+    return tuple(bool(p) and c >= 3 for p, c in zip(periodic, cells_per_axis))
 
 
 def _layout(t: int):
@@ -414,10 +436,15 @@ def _wrap(x, box: Box):
     return jnp.where(jnp.asarray(box.periodic), wrapped, x)
 
 
-def _min_image(d, length):
-    """Minimum image of differences |d| <= length of wrapped coordinates."""
+def _image_separation(xa, xb, length, xp=jnp):
+    """xa - xb' for wrapped coordinates, xb' the periodic image of xb nearest to xa: the
+    image is taken first (xb + k L, k in {-1, 0, 1}) and then subtracted, the arithmetic of
+    the stencil's image tables (`_candidate_coordinates`), so that the build, the sizing
+    counts and `brute_force` round every pair alike."""
+    d = xa - xb
     half = 0.5 * length
-    return jnp.where(d > half, d - length, jnp.where(d < -half, d + length, d))
+    k = xp.where(d > half, 1.0, xp.where(d < -half, -1.0, 0.0)).astype(d.dtype)
+    return xa - (xb + k * length)
 
 
 def _overflow_geometry(cells_per_axis, box: Box, max_radius):
@@ -458,13 +485,13 @@ def _in_row_blocks(fn, rows, fills, n_blocks: int):
 
 
 def _stencil_table(cells_per_axis, periodic):
-    """The (M + 1, S) stencil table of `_stencil`: a constant if small, else computed in the
-    graph."""
+    """The (M + 1, S) stencil table of `_stencil` and its (M + 1, S, ndim) periodic images:
+    constants if small, else computed in the graph."""
     nc = tuple(cells_per_axis)
     s = 3 ** sum(c > 1 for c in nc)
-    if (int(np.prod(nc)) + 1) * s <= _MAX_CONSTANT:
-        return jnp.asarray(_stencil(nc, periodic))
-    return _stencil(nc, periodic, jnp)
+    if (int(np.prod(nc)) + 1) * s * len(nc) <= _MAX_CONSTANT:
+        return tuple(jnp.asarray(t) for t in _stencil(nc, periodic, images=True))
+    return _stencil(nc, periodic, jnp, images=True)
 
 
 def _sort_by_cell(cells_per_axis, xw, box: Box):
@@ -487,15 +514,32 @@ def _sort_by_cell(cells_per_axis, xw, box: Box):
     return cell, order, cell_s, count, start, sorted_pos
 
 
-def _stencil_contents(nbr, count, start, n_slots: int, t_max: int, sentinel: int):
+def _axes(imaged):
+    """The indices of the True entries of a per-axis tuple of bools."""
+    return tuple(d for d, on in enumerate(imaged) if on)
+
+
+def _candidate_coordinates(coords, cand, shift, imaged, box: Box):
+    """Per axis, the (C + 1, slots) table ``coords[d][cand]`` of the candidates'
+    coordinates, on the ``imaged`` axes moved to the periodic image next to the row's cell
+    (``shift``: the images, in box lengths, of those axes, from `_stencil_contents`)."""
+    shifted = dict(zip(_axes(imaged), shift))
+    return [coords[d][cand] + shifted[d].astype(coords[d].dtype) * box.size[d]
+            if d in shifted else coords[d][cand] for d in range(len(coords))]
+
+
+def _stencil_contents(nbr, count, start, n_slots: int, t_max: int, sentinel: int,
+                      images=None, axes=()):
     """The contents of every row's stencil cells, concatenated in stencil order.
 
     Args: nbr (R, S) stencil cells of each row (`_stencil`); count, start (M + 1,) per cell
     (of some cell-sorted array); n_slots >= t_max slots per row, of which the first t_max
-    may be filled; sentinel: the index of the padding.
+    may be filled; sentinel: the index of the padding; images (R, S, ndim) the stencil's
+    periodic images (`_stencil`), and ``axes`` the axes (indices) to return them for.
 
     Returns: (positions in the sorted array (R, n_slots) padded with ``sentinel``, the number
-    of particles in each row's stencil (R,), where each stencil cell begins (R, S))."""
+    of particles in each row's stencil (R,), where each stencil cell begins (R, S), and for
+    each of ``axes`` the image (box lengths, (R, n_slots) int32) of every slot's candidate)."""
     rows, n_sten = nbr.shape
     sten_count = count[nbr]
     sten_end = jnp.cumsum(sten_count, axis=1)
@@ -504,13 +548,16 @@ def _stencil_contents(nbr, count, start, n_slots: int, t_max: int, sentinel: int
     tt = jnp.arange(n_slots, dtype=jnp.int32)[None, :]
     offset = start[nbr] - sten_begin  # candidate t in stencil cell s is at offset[s] + t
     first = jnp.broadcast_to(offset[:, :1], (rows, n_slots))
+    shift = [jnp.broadcast_to(images[:, :1, d], (rows, n_slots)) for d in axes]
     for j in range(1, n_sten):
-        first = jnp.where(tt >= sten_begin[:, j : j + 1], offset[:, j : j + 1], first)
+        later = tt >= sten_begin[:, j : j + 1]
+        first = jnp.where(later, offset[:, j : j + 1], first)
+        shift = [jnp.where(later, images[:, j : j + 1, d], k) for d, k in zip(axes, shift)]
     valid = tt < jnp.minimum(n_cand, t_max)[:, None]
-    return jnp.where(valid, first + tt, sentinel), n_cand, sten_begin
+    return jnp.where(valid, first + tt, sentinel), n_cand, sten_begin, shift
 
 
-def _hit_words(layout, box: Box, tables, own_x, own_r, own_t, own_cells):
+def _hit_words(layout, box: Box, tables, own_x, own_r, own_t, own_cells, imaged):
     """Hit words (R, n_words) of R particles against their candidates.
 
     ``tables`` is a list of sections, each (coordinates: one (C + 1, slots) table per axis,
@@ -519,7 +566,9 @@ def _hit_words(layout, box: Box, tables, own_x, own_r, own_t, own_cells):
     of the sections side by side. A pair is a hit where r^2 < max(R_a^2, R_b^2), except at
     slot ``own_t`` of the first section (the particle itself). Each section is tested and
     packed on its own, so that XLA fuses its gathers into the test (a concatenation of the
-    sections' candidates would be materialised)."""
+    sections' candidates would be materialised). ``imaged[i]`` (one bool per axis): the
+    periodic axes on which section i's coordinates are already the images next to the row's
+    cell (`_image_axes`), so that the separation needs no minimum image there."""
     chunk, bits = layout["chunk"], layout["bits"]
     rows = own_r.shape[0]
     wd = _word_dtype()
@@ -530,9 +579,10 @@ def _hit_words(layout, box: Box, tables, own_x, own_r, own_t, own_cells):
         n_slots = tab_r.shape[1]
         r2 = 0.0
         for d in range(len(own_x)):
-            diff = own_x[d][:, None] - tab_x[d][cells]
-            if box.periodic[d]:
-                diff = _min_image(diff, box.size[d])
+            if box.periodic[d] and not imaged[i][d]:
+                diff = _image_separation(own_x[d][:, None], tab_x[d][cells], box.size[d])
+            else:
+                diff = own_x[d][:, None] - tab_x[d][cells]
             r2 = r2 + diff * diff
         hit = r2 < jnp.maximum(own_r[:, None], tab_r[cells])
         if i == 0:
@@ -664,7 +714,8 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
     #    3^ndim stencil cells (sorted positions, padded with the sentinel N)
     cell, order, cell_s, count, start, sorted_pos = _sort_by_cell(capacity.cells_per_axis, xw,
                                                                   box)
-    nbr = _stencil_table(capacity.cells_per_axis, box.periodic)
+    nbr, images = _stencil_table(capacity.cells_per_axis, box.periodic)
+    imaged = _image_axes(capacity.cells_per_axis, box.periodic)
     lay = _layout(t_max)
     n_fine = lay["n_slots"]
     if two:  # a second section of whole words of the same width: the wide candidates
@@ -672,7 +723,8 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         slots_w = lay["bits"] * math.ceil(t_wide / lay["bits"])
         lay = dict(lay, n_words=lay["n_words"] + slots_w // lay["bits"],
                    n_slots=n_fine + slots_w)
-    cand, n_cand, sten_begin = _stencil_contents(nbr, count, start, n_fine, t_max, n)
+    cand, n_cand, sten_begin, shift = _stencil_contents(nbr, count, start, n_fine, t_max, n,
+                                                        images, _axes(imaged))
     cand = materialise(cand, n_cand[0] >= 0)  # computed once, not in each table below
     ids = _append(order, n)
     xs = [_append(xw[:, d][order], jnp.inf) for d in range(ndim)]  # sorted, + sentinel
@@ -691,7 +743,8 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
     else:
         xs_fine, rs_fine = xs, rs
     tables, cand_id, xs, rs = materialise(
-        ([([xs_fine[d][cand] for d in range(ndim)], rs_fine[cand])], ids[cand], xs, rs),
+        ([(_candidate_coordinates(xs_fine, cand, shift, imaged, box), rs_fine[cand])], ids[cand],
+         xs, rs),
         n_cand[0] >= 0)
     # the particle itself is candidate t_self of its own cell (the centre stencil cell)
     iota = jnp.arange(n, dtype=jnp.int32)
@@ -707,7 +760,8 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         nc_c = capacity.coarse_cells_per_axis
         m_c = int(np.prod(nc_c))
         cell_c, order_c, cell_cs, count_c, start_c, sorted_pos_c = _sort_by_cell(nc_c, xw, box)
-        nbr_c = _stencil_table(nc_c, box.periodic)
+        nbr_c, images_c = _stencil_table(nc_c, box.periodic)
+        imaged_c = _image_axes(nc_c, box.periodic)
         w_rows = capacity.wide_rows
         # the wide particles in coarse-cell order (padded with N), and their coarse cells
         wsel = jnp.nonzero(wide[order_c], size=w_rows, fill_value=n)[0].astype(jnp.int32)
@@ -716,15 +770,17 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         w_cell = jnp.where(w_valid, cell_cs[jnp.minimum(wsel, n - 1)], m_c)
         count_w = jnp.zeros(m_c + 1, jnp.int32).at[w_cell].add(w_valid.astype(jnp.int32))
         start_w = jnp.cumsum(count_w) - count_w
-        cand_w, n_cand_w, _ = _stencil_contents(nbr_c, count_w, start_w, slots_w, t_wide,
-                                                w_rows)
+        cand_w, n_cand_w, _, shift_w = _stencil_contents(nbr_c, count_w, start_w, slots_w,
+                                                         t_wide, w_rows, images_c,
+                                                         _axes(imaged_c))
         safe_w = jnp.minimum(w_ids, n - 1)
         wx = [_append(jnp.where(w_valid, xw[safe_w, d], jnp.inf), jnp.inf)
               for d in range(ndim)]
         wr = _append(jnp.where(w_valid, r2[safe_w], 0.0), 0.0)
         wid = _append(w_ids, n)
-        tables.append(materialise(([wx[d][cand_w] for d in range(ndim)], wr[cand_w]),
-                                  n_cand_w[0] >= 0))
+        tables.append(materialise(
+            (_candidate_coordinates(wx, cand_w, shift_w, imaged_c, box), wr[cand_w]),
+            n_cand_w[0] >= 0))
         cand_w_id = materialise(wid[cand_w], n_cand_w[0] >= 0)
         own_cells.append(cell_c[order])
         lookup = _two_section_lookup(cand_id, cand_w_id)
@@ -735,7 +791,9 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
     # padding rows: at infinity with radius 0 in the empty cells (no hits)
     fills = ([jnp.inf] * ndim, 0.0, -1, [m] + ([m_c] if two else []))
     words = _in_row_blocks(
-        lambda ox, orr, ot, oc: _hit_words(lay, box, tables, ox, orr, ot, oc), own, fills,
+        lambda ox, orr, ot, oc: _hit_words(lay, box, tables, ox, orr, ot, oc,
+                                           [imaged] + ([imaged_c] if two else [])),
+        own, fills,
         -(-n * lay["n_slots"] // _MAX_TEST_ENTRIES))
     # 4. per particle (original order): compaction of the hit bits into K slots
     words = words[sorted_pos]  # (N, n_words)
@@ -753,18 +811,19 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         # 5. the wide particles' own rows: against every particle in their coarse stencil
         t_coarse = capacity.coarse_candidates
         lay_c = _layout(t_coarse)
-        cand_c, n_cand_c, sten_begin_c = _stencil_contents(nbr_c, count_c, start_c,
-                                                           lay_c["n_slots"], t_coarse, n)
+        cand_c, n_cand_c, sten_begin_c, shift_c = _stencil_contents(
+            nbr_c, count_c, start_c, lay_c["n_slots"], t_coarse, n, images_c, _axes(imaged_c))
         xs_c = [_append(xw[:, d][order_c], jnp.inf) for d in range(ndim)]
         rs_c = _append(r2[order_c], 0.0)
         coarse_tables, coarse_id = materialise(
-            ([([xs_c[d][cand_c] for d in range(ndim)], rs_c[cand_c])],
+            ([(_candidate_coordinates(xs_c, cand_c, shift_c, imaged_c, box), rs_c[cand_c])],
              _append(order_c, n)[cand_c]), n_cand_c[0] >= 0)
         t_self_c = jnp.where(
             w_valid,
             sten_begin_c[w_cell, nbr_c.shape[1] // 2] + wsel - start_c[w_cell], -1)
         w_words = _in_row_blocks(
-            lambda ox, orr, ot, oc: _hit_words(lay_c, box, coarse_tables, ox, orr, ot, oc),
+            lambda ox, orr, ot, oc: _hit_words(lay_c, box, coarse_tables, ox, orr, ot, oc,
+                                               [imaged_c]),
             ([wx[d][:w_rows] for d in range(ndim)], wr[:w_rows], t_self_c, [w_cell]),
             ([jnp.inf] * ndim, 0.0, -1, [m_c]),
             -(-w_rows * lay_c["n_slots"] // _MAX_TEST_ENTRIES))
@@ -918,11 +977,10 @@ def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True):
         b = order[first + np.arange(a.size)]
         r2 = 0.0
         for d in range(xw.shape[1]):
-            diff = xw[a, d] - xw[b, d]
             if box.periodic[d]:
-                half = 0.5 * size[d]
-                diff = np.where(diff > half, diff - size[d],
-                                np.where(diff < -half, diff + size[d], diff))
+                diff = _image_separation(xw[a, d], xw[b, d], size[d], np)
+            else:
+                diff = xw[a, d] - xw[b, d]
             r2 = r2 + diff * diff
         hit = (r2 < np.maximum(r2_own[a], r2_own[b])) & (a != b)
         neighbours += np.bincount(a[hit], minlength=n)
@@ -945,12 +1003,14 @@ def listed_counts(idx, positions, smoothing_length, box: Box, factor: float):
 
 def _within(xw_a, xw_b, r2_a, r2_b, box: Box):
     """`build`'s pair criterion r^2 < max(R_a^2, R_b^2) for wrapped positions (..., ndim)
-    broadcast against each other (minimum image on periodic axes) and squared radii."""
+    broadcast against each other (nearest image on periodic axes, `_image_separation`) and
+    squared radii."""
     r2 = 0.0
     for d in range(xw_a.shape[-1]):
-        diff = xw_a[..., d] - xw_b[..., d]
         if box.periodic[d]:
-            diff = _min_image(diff, box.size[d])
+            diff = _image_separation(xw_a[..., d], xw_b[..., d], box.size[d])
+        else:
+            diff = xw_a[..., d] - xw_b[..., d]
         r2 = r2 + diff * diff
     return r2 < jnp.maximum(r2_a, r2_b)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import itertools
 
 import jax
 import jax.numpy as jnp
@@ -379,6 +380,62 @@ def test_stencil_table_in_graph_matches_host(cells, periodic):
     for row in host[:m]:  # no cell twice
         real = row[row < m]
         assert len(np.unique(real)) == len(real)
+
+
+@pytest.mark.parametrize("cells,periodic", [((5,), (True,)), ((3, 4), (True, False)),
+                                            ((3, 4, 3), (True, True, False)),
+                                            ((4, 1, 3), (True, True, True))])
+def test_stencil_images_bring_each_stencil_cell_next_to_its_cell(cells, periodic):
+    """Shifted by its image (k box lengths), every stencil cell is the cell's neighbour at
+    the stencil offset itself: its lower corner is the cell's plus the offset, cell for
+    cell, on every axis of 3 or more cells (host and in-graph tables equal)."""
+    table, images = nb._stencil(cells, periodic, images=True)
+    graph = jax.jit(nb._stencil, static_argnums=(0, 1, 2, 3))(cells, periodic, jnp, True)
+    np.testing.assert_array_equal(images, np.asarray(graph[1]))
+    m = int(np.prod(cells))
+    assert images.shape == (m + 1, table.shape[1], len(cells))
+    assert (images[m] == 0).all()
+    coords = np.stack(np.unravel_index(np.arange(m), cells), axis=-1)  # (M, ndim)
+    offsets = [(0,) if c == 1 else (-1, 0, 1) for c in cells]
+    for s, off in enumerate(itertools.product(*offsets)):
+        real = table[:m, s] < m
+        other = coords[np.minimum(table[:m, s], m - 1)]
+        moved = other + images[:m, s] * np.asarray(cells)
+        np.testing.assert_array_equal(moved[real], (coords + np.asarray(off))[real])
+        assert set(np.unique(images[:m, s])) <= {-1, 0, 1}
+        for d, c in enumerate(cells):
+            if not periodic[d] or c == 1:
+                assert (images[:m, s, d] == 0).all()
+
+
+@pytest.mark.parametrize("ndim,periodic", [(2, (True, True)), (2, (True, False)),
+                                           (3, (True, True, True)), (3, (False, True, True))])
+def test_pairs_across_periodic_faces_with_three_cells(ndim, periodic):
+    """The tightest grid for the stencil's periodic images: 3 cells on the periodic axes
+    (cells as wide as the search radius allows, so that the stencil spans the whole box),
+    most particles within a search radius of the faces and corners, where pairs wrap: exactly
+    brute force, also after a move and h growth with the same capacity."""
+    rng = np.random.default_rng(7 + ndim)
+    n = 600 if ndim == 2 else 900
+    x = rng.random((n, ndim))
+    near_face = rng.random(n) < 0.7
+    x[near_face] = np.where(rng.random((near_face.sum(), ndim)) < 0.5,
+                            0.12 * rng.random((near_face.sum(), ndim)),
+                            1.0 - 0.12 * rng.random((near_face.sum(), ndim)))
+    h = np.full(n, 0.32 / (SUPPORT * (1 + nb.DEFAULT_SKIN))) * rng.uniform(0.5, 1.0, n)
+    box = Box(np.zeros(ndim), np.ones(ndim), periodic)
+    nl = nb.allocate(x, h, box, support=SUPPORT)
+    assert nl.capacity.cells_per_axis == (3,) * ndim
+    assert_well_formed(nl)
+    ref = assert_matches_brute_force(nl, x, h, box)
+    assert_symmetric(nl)
+    wrapping = [(a, b) for a, row in enumerate(row_sets(ref)) for b in row
+                if np.any(np.abs(x[a] - x[b])[list(periodic)] > 0.5)]
+    assert len(wrapping) > n  # the case tests pairs through the faces
+    x2 = x + 0.02 * rng.uniform(-1, 1, x.shape)
+    nl2 = nb.update(nl, x2, h * 1.02, box)
+    never_silently_wrong(nl2, x2, h * 1.02, box)
+    assert not bool(nl2.overflow)
 
 
 def test_two_cells_on_a_periodic_axis_rejected():
