@@ -324,39 +324,30 @@ class NeighbourList(eqx.Module):
 # static layout helpers (numpy, evaluated at trace time)
 
 
-def _stencil(cells_per_axis, periodic, xp=np, images=False):
+def _stencil(cells_per_axis, periodic, xp=np):
     """(M + 1, S) int32 table of the stencil cells of every cell, with ``xp`` numpy (host)
     or jax.numpy (computed in the graph from an iota, so that no large constant is embedded
     in the program). Index M is an empty cell: used where the stencil leaves an open axis,
-    and row M is all M. Column S // 2 is the cell itself.
-
-    With ``images`` also an (M + 1, S, ndim) int32 table: the box lengths k (-1, 0 or 1) to
-    add along each axis to the coordinates of a stencil cell's particles to bring them next
-    to the cell, where the stencil wraps around a periodic axis (0 elsewhere)."""
+    and row M is all M. Column S // 2 is the cell itself."""
     nc = tuple(cells_per_axis)
     m = int(np.prod(nc))
     strides = np.cumprod((1,) + nc[::-1])[:-1][::-1]
     flat = xp.arange(m + 1, dtype=np.int32)
     coords = [(flat // int(strides[d])) % nc[d] for d in range(len(nc))]
     offsets = [(0,) if n == 1 else (-1, 0, 1) for n in nc]
-    columns, shifts = [], []
+    columns = []
     for off in itertools.product(*offsets):
         index = xp.zeros(m + 1, dtype=np.int32)
         valid = flat < m
-        ks = []
         for d, n in enumerate(nc):
             c = coords[d] + off[d]
-            ks.append(xp.where(valid, c // n, 0).astype(np.int32) if periodic[d]
-                      else xp.zeros(m + 1, dtype=np.int32))
             if periodic[d]:
                 c = c % n
             else:
                 valid = valid & (c >= 0) & (c < n)
             index = index + c * int(strides[d])
         columns.append(xp.where(valid, index, m).astype(np.int32))
-        shifts.append(xp.stack(ks, axis=-1))
-    table = xp.stack(columns, axis=-1)
-    return (table, xp.stack(shifts, axis=1)) if images else table
+    return xp.stack(columns, axis=-1)
 
 
 def _image_axes(cells_per_axis, periodic):
@@ -485,13 +476,13 @@ def _in_row_blocks(fn, rows, fills, n_blocks: int):
 
 
 def _stencil_table(cells_per_axis, periodic):
-    """The (M + 1, S) stencil table of `_stencil` and its (M + 1, S, ndim) periodic images:
-    constants if small, else computed in the graph."""
+    """The (M + 1, S) stencil table of `_stencil`: a constant if small, else computed in the
+    graph."""
     nc = tuple(cells_per_axis)
     s = 3 ** sum(c > 1 for c in nc)
-    if (int(np.prod(nc)) + 1) * s * len(nc) <= _MAX_CONSTANT:
-        return tuple(jnp.asarray(t) for t in _stencil(nc, periodic, images=True))
-    return _stencil(nc, periodic, jnp, images=True)
+    if (int(np.prod(nc)) + 1) * s <= _MAX_CONSTANT:
+        return jnp.asarray(_stencil(nc, periodic))
+    return _stencil(nc, periodic, jnp)
 
 
 def _sort_by_cell(cells_per_axis, xw, box: Box):
@@ -514,32 +505,41 @@ def _sort_by_cell(cells_per_axis, xw, box: Box):
     return cell, order, cell_s, count, start, sorted_pos
 
 
-def _axes(imaged):
-    """The indices of the True entries of a per-axis tuple of bools."""
-    return tuple(d for d, on in enumerate(imaged) if on)
+def _candidate_coordinates(coords, cand, cells_per_axis, box: Box):
+    """Per axis, the (M + 1, slots) table ``coords[d][cand]`` of the candidates' wrapped
+    coordinates (row r: the stencil of cell r), on the `_image_axes` moved to the periodic
+    image nearest to the centre of the row's cell: x + k L, k in {-1, 0, 1}.
+
+    For a pair within the search radius (less than a cell width w, and L >= 3 w) that image
+    is the one nearest to the row's particle too (within 1.5 w of the centre; the other
+    images lie at least L - 1.5 w away), so the table holds the very x_b + k L of
+    `_image_separation`."""
+    nc = tuple(cells_per_axis)
+    strides = np.cumprod((1,) + nc[::-1])[:-1][::-1]
+    rows = jnp.arange(int(np.prod(nc)) + 1, dtype=jnp.int32)  # the last: the empty cell
+    widths = _cell_widths(nc, box)
+    out = []
+    for d, on in enumerate(_image_axes(nc, box.periodic)):
+        x = coords[d][cand]
+        if on:
+            centre = box.lower[d] + ((rows // int(strides[d])) % nc[d] + 0.5) * widths[d]
+            off = x - centre.astype(x.dtype)[:, None]
+            half = 0.5 * box.size[d]
+            k = jnp.where(off > half, -1.0, jnp.where(off < -half, 1.0, 0.0)).astype(x.dtype)
+            x = x + k * box.size[d]
+        out.append(x)
+    return out
 
 
-def _candidate_coordinates(coords, cand, shift, imaged, box: Box):
-    """Per axis, the (C + 1, slots) table ``coords[d][cand]`` of the candidates'
-    coordinates, on the ``imaged`` axes moved to the periodic image next to the row's cell
-    (``shift``: the images, in box lengths, of those axes, from `_stencil_contents`)."""
-    shifted = dict(zip(_axes(imaged), shift))
-    return [coords[d][cand] + shifted[d].astype(coords[d].dtype) * box.size[d]
-            if d in shifted else coords[d][cand] for d in range(len(coords))]
-
-
-def _stencil_contents(nbr, count, start, n_slots: int, t_max: int, sentinel: int,
-                      images=None, axes=()):
+def _stencil_contents(nbr, count, start, n_slots: int, t_max: int, sentinel: int):
     """The contents of every row's stencil cells, concatenated in stencil order.
 
     Args: nbr (R, S) stencil cells of each row (`_stencil`); count, start (M + 1,) per cell
     (of some cell-sorted array); n_slots >= t_max slots per row, of which the first t_max
-    may be filled; sentinel: the index of the padding; images (R, S, ndim) the stencil's
-    periodic images (`_stencil`), and ``axes`` the axes (indices) to return them for.
+    may be filled; sentinel: the index of the padding.
 
     Returns: (positions in the sorted array (R, n_slots) padded with ``sentinel``, the number
-    of particles in each row's stencil (R,), where each stencil cell begins (R, S), and for
-    each of ``axes`` the image (box lengths, (R, n_slots) int32) of every slot's candidate)."""
+    of particles in each row's stencil (R,), where each stencil cell begins (R, S))."""
     rows, n_sten = nbr.shape
     sten_count = count[nbr]
     sten_end = jnp.cumsum(sten_count, axis=1)
@@ -548,13 +548,10 @@ def _stencil_contents(nbr, count, start, n_slots: int, t_max: int, sentinel: int
     tt = jnp.arange(n_slots, dtype=jnp.int32)[None, :]
     offset = start[nbr] - sten_begin  # candidate t in stencil cell s is at offset[s] + t
     first = jnp.broadcast_to(offset[:, :1], (rows, n_slots))
-    shift = [jnp.broadcast_to(images[:, :1, d], (rows, n_slots)) for d in axes]
     for j in range(1, n_sten):
-        later = tt >= sten_begin[:, j : j + 1]
-        first = jnp.where(later, offset[:, j : j + 1], first)
-        shift = [jnp.where(later, images[:, j : j + 1, d], k) for d, k in zip(axes, shift)]
+        first = jnp.where(tt >= sten_begin[:, j : j + 1], offset[:, j : j + 1], first)
     valid = tt < jnp.minimum(n_cand, t_max)[:, None]
-    return jnp.where(valid, first + tt, sentinel), n_cand, sten_begin, shift
+    return jnp.where(valid, first + tt, sentinel), n_cand, sten_begin
 
 
 def _hit_words(layout, box: Box, tables, own_x, own_r, own_t, own_cells, imaged):
@@ -626,6 +623,8 @@ def _compact(layout, lookup, n, rows_words, rows_keys, first: int, width: int):
         before = jnp.take_along_axis(rows_incl - rows_pop, wk, axis=1)
     bit = _select_bit(word_k, kk - before)
     flat = jnp.minimum(wk * bits + bit, n_slots - 1)
+    if r > 0:  # the slots' candidates into a buffer: the search above, without the lookup's
+        flat = materialise(flat, rows_incl[0, -1] >= 0)  # gather, vectorises (4x faster)
     return jnp.where(kk < rows_incl[:, -1:], lookup(rows_keys, flat), n).astype(jnp.int32)
 
 
@@ -714,7 +713,7 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
     #    3^ndim stencil cells (sorted positions, padded with the sentinel N)
     cell, order, cell_s, count, start, sorted_pos = _sort_by_cell(capacity.cells_per_axis, xw,
                                                                   box)
-    nbr, images = _stencil_table(capacity.cells_per_axis, box.periodic)
+    nbr = _stencil_table(capacity.cells_per_axis, box.periodic)
     imaged = _image_axes(capacity.cells_per_axis, box.periodic)
     lay = _layout(t_max)
     n_fine = lay["n_slots"]
@@ -723,8 +722,7 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         slots_w = lay["bits"] * math.ceil(t_wide / lay["bits"])
         lay = dict(lay, n_words=lay["n_words"] + slots_w // lay["bits"],
                    n_slots=n_fine + slots_w)
-    cand, n_cand, sten_begin, shift = _stencil_contents(nbr, count, start, n_fine, t_max, n,
-                                                        images, _axes(imaged))
+    cand, n_cand, sten_begin = _stencil_contents(nbr, count, start, n_fine, t_max, n)
     cand = materialise(cand, n_cand[0] >= 0)  # computed once, not in each table below
     ids = _append(order, n)
     xs = [_append(xw[:, d][order], jnp.inf) for d in range(ndim)]  # sorted, + sentinel
@@ -743,7 +741,8 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
     else:
         xs_fine, rs_fine = xs, rs
     tables, cand_id, xs, rs = materialise(
-        ([(_candidate_coordinates(xs_fine, cand, shift, imaged, box), rs_fine[cand])], ids[cand],
+        ([(_candidate_coordinates(xs_fine, cand, capacity.cells_per_axis, box), rs_fine[cand])],
+          ids[cand],
          xs, rs),
         n_cand[0] >= 0)
     # the particle itself is candidate t_self of its own cell (the centre stencil cell)
@@ -760,7 +759,7 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         nc_c = capacity.coarse_cells_per_axis
         m_c = int(np.prod(nc_c))
         cell_c, order_c, cell_cs, count_c, start_c, sorted_pos_c = _sort_by_cell(nc_c, xw, box)
-        nbr_c, images_c = _stencil_table(nc_c, box.periodic)
+        nbr_c = _stencil_table(nc_c, box.periodic)
         imaged_c = _image_axes(nc_c, box.periodic)
         w_rows = capacity.wide_rows
         # the wide particles in coarse-cell order (padded with N), and their coarse cells
@@ -770,16 +769,15 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         w_cell = jnp.where(w_valid, cell_cs[jnp.minimum(wsel, n - 1)], m_c)
         count_w = jnp.zeros(m_c + 1, jnp.int32).at[w_cell].add(w_valid.astype(jnp.int32))
         start_w = jnp.cumsum(count_w) - count_w
-        cand_w, n_cand_w, _, shift_w = _stencil_contents(nbr_c, count_w, start_w, slots_w,
-                                                         t_wide, w_rows, images_c,
-                                                         _axes(imaged_c))
+        cand_w, n_cand_w, _ = _stencil_contents(nbr_c, count_w, start_w, slots_w, t_wide,
+                                                w_rows)
         safe_w = jnp.minimum(w_ids, n - 1)
         wx = [_append(jnp.where(w_valid, xw[safe_w, d], jnp.inf), jnp.inf)
               for d in range(ndim)]
         wr = _append(jnp.where(w_valid, r2[safe_w], 0.0), 0.0)
         wid = _append(w_ids, n)
         tables.append(materialise(
-            (_candidate_coordinates(wx, cand_w, shift_w, imaged_c, box), wr[cand_w]),
+            (_candidate_coordinates(wx, cand_w, nc_c, box), wr[cand_w]),
             n_cand_w[0] >= 0))
         cand_w_id = materialise(wid[cand_w], n_cand_w[0] >= 0)
         own_cells.append(cell_c[order])
@@ -811,12 +809,12 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         # 5. the wide particles' own rows: against every particle in their coarse stencil
         t_coarse = capacity.coarse_candidates
         lay_c = _layout(t_coarse)
-        cand_c, n_cand_c, sten_begin_c, shift_c = _stencil_contents(
-            nbr_c, count_c, start_c, lay_c["n_slots"], t_coarse, n, images_c, _axes(imaged_c))
+        cand_c, n_cand_c, sten_begin_c = _stencil_contents(nbr_c, count_c, start_c,
+                                                           lay_c["n_slots"], t_coarse, n)
         xs_c = [_append(xw[:, d][order_c], jnp.inf) for d in range(ndim)]
         rs_c = _append(r2[order_c], 0.0)
         coarse_tables, coarse_id = materialise(
-            ([(_candidate_coordinates(xs_c, cand_c, shift_c, imaged_c, box), rs_c[cand_c])],
+            ([(_candidate_coordinates(xs_c, cand_c, nc_c, box), rs_c[cand_c])],
              _append(order_c, n)[cand_c]), n_cand_c[0] >= 0)
         t_self_c = jnp.where(
             w_valid,

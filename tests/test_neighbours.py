@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import itertools
 
 import jax
 import jax.numpy as jnp
@@ -385,27 +384,33 @@ def test_stencil_table_in_graph_matches_host(cells, periodic):
 @pytest.mark.parametrize("cells,periodic", [((5,), (True,)), ((3, 4), (True, False)),
                                             ((3, 4, 3), (True, True, False)),
                                             ((4, 1, 3), (True, True, True))])
-def test_stencil_images_bring_each_stencil_cell_next_to_its_cell(cells, periodic):
-    """Shifted by its image (k box lengths), every stencil cell is the cell's neighbour at
-    the stencil offset itself: its lower corner is the cell's plus the offset, cell for
-    cell, on every axis of 3 or more cells (host and in-graph tables equal)."""
-    table, images = nb._stencil(cells, periodic, images=True)
-    graph = jax.jit(nb._stencil, static_argnums=(0, 1, 2, 3))(cells, periodic, jnp, True)
-    np.testing.assert_array_equal(images, np.asarray(graph[1]))
-    m = int(np.prod(cells))
-    assert images.shape == (m + 1, table.shape[1], len(cells))
-    assert (images[m] == 0).all()
-    coords = np.stack(np.unravel_index(np.arange(m), cells), axis=-1)  # (M, ndim)
-    offsets = [(0,) if c == 1 else (-1, 0, 1) for c in cells]
-    for s, off in enumerate(itertools.product(*offsets)):
-        real = table[:m, s] < m
-        other = coords[np.minimum(table[:m, s], m - 1)]
-        moved = other + images[:m, s] * np.asarray(cells)
-        np.testing.assert_array_equal(moved[real], (coords + np.asarray(off))[real])
-        assert set(np.unique(images[:m, s])) <= {-1, 0, 1}
-        for d, c in enumerate(cells):
-            if not periodic[d] or c == 1:
-                assert (images[:m, s, d] == 0).all()
+def test_candidate_tables_hold_the_images_next_to_each_cell(cells, periodic):
+    """Every candidate in a cell's stencil table is the periodic image of a particle (x + k L,
+    k integer) within 1.5 cell widths of the cell's centre on the axes of 3 or more cells,
+    and the particle itself on the other axes."""
+    rng = np.random.default_rng(3)
+    ndim = len(cells)
+    box = Box(np.full(ndim, -0.5), np.full(ndim, 1.5), periodic)  # lower != 0, L = 2
+    x = jnp.asarray(-0.5 + 2.0 * rng.random((400, ndim)))
+    cell, order, _, count, start, _ = nb._sort_by_cell(cells, x, box)
+    nbr = nb._stencil(cells, periodic)
+    t = int(np.max(np.asarray(count)[nbr].sum(1)))
+    cand, n_cand, _ = nb._stencil_contents(jnp.asarray(nbr), count, start, t, t, len(x))
+    coords = [nb._append(x[:, d][order], jnp.inf) for d in range(ndim)]
+    table = nb._candidate_coordinates(coords, cand, cells, box)
+    m, width = int(np.prod(cells)), 2.0 / np.asarray(cells)
+    centre = -0.5 + (np.stack(np.unravel_index(np.arange(m), cells), -1) + 0.5) * width
+    real = np.arange(t)[None, :] < np.asarray(n_cand)[:m, None]
+    for d in range(ndim):
+        got, raw = np.asarray(table[d])[:m][real], np.asarray(coords[d][cand])[:m][real]
+        k = (got - raw) / 2.0
+        np.testing.assert_allclose(k, np.round(k), rtol=0, atol=1e-12)
+        if periodic[d] and cells[d] >= 3:
+            near = np.broadcast_to(centre[:, d : d + 1], real.shape)[real]
+            assert (np.abs(got - near) <= 1.5 * width[d] + 1e-12).all()
+            assert (np.round(k) != 0).any()  # some stencils wrap
+        else:
+            np.testing.assert_array_equal(got, raw)
 
 
 @pytest.mark.parametrize("ndim,periodic", [(2, (True, True)), (2, (True, False)),
