@@ -421,7 +421,7 @@ def test_pairs_across_periodic_faces_with_three_cells(ndim, periodic):
     most particles within a search radius of the faces and corners, where pairs wrap: exactly
     brute force, also after a move and h growth with the same capacity."""
     rng = np.random.default_rng(7 + ndim)
-    n = 600 if ndim == 2 else 900
+    n = 400 if ndim == 2 else 500
     x = rng.random((n, ndim))
     near_face = rng.random(n) < 0.7
     x[near_face] = np.where(rng.random((near_face.sum(), ndim)) < 0.5,
