@@ -324,6 +324,12 @@ class NeighbourList(eqx.Module):
 # static layout helpers (numpy, evaluated at trace time)
 
 
+def _strides(cells_per_axis) -> np.ndarray:
+    """Row-major strides (ndim,) int64 of the flat cell index over ``cells_per_axis``."""
+    nc = tuple(cells_per_axis)
+    return np.cumprod((1,) + nc[::-1])[:-1][::-1]
+
+
 def _stencil(cells_per_axis, periodic, xp=np):
     """(M + 1, S) int32 table of the stencil cells of every cell, with ``xp`` numpy (host)
     or jax.numpy (computed in the graph from an iota, so that no large constant is embedded
@@ -331,7 +337,7 @@ def _stencil(cells_per_axis, periodic, xp=np):
     and row M is all M. Column S // 2 is the cell itself."""
     nc = tuple(cells_per_axis)
     m = int(np.prod(nc))
-    strides = np.cumprod((1,) + nc[::-1])[:-1][::-1]
+    strides = _strides(nc)
     flat = xp.arange(m + 1, dtype=np.int32)
     coords = [(flat // int(strides[d])) % nc[d] for d in range(len(nc))]
     offsets = [(0,) if n == 1 else (-1, 0, 1) for n in nc]
@@ -387,7 +393,7 @@ def _bin(cells_per_axis, xw, box: Box):
     w = _cell_widths(nc, box)
     ci = jnp.nan_to_num(jnp.floor((xw - box.lower) / w))  # NaN (a broken state): cell 0
     ci = jnp.clip(ci, 0, jnp.asarray(nc, dtype=ci.dtype) - 1).astype(jnp.int32)
-    strides = np.cumprod((1,) + nc[::-1])[:-1][::-1].astype(np.int32)
+    strides = _strides(nc).astype(np.int32)
     return jnp.sum(ci * jnp.asarray(strides), axis=-1, dtype=jnp.int32)
 
 
@@ -427,15 +433,19 @@ def _wrap(x, box: Box):
     return jnp.where(jnp.asarray(box.periodic), wrapped, x)
 
 
+def _image_count(d, length, xp=jnp):
+    """k in {-1, 0, 1} (d's dtype) such that xb + k L is the periodic image of xb nearest to
+    xa, for d = xa - xb of wrapped coordinates."""
+    half = 0.5 * length
+    return xp.where(d > half, 1.0, xp.where(d < -half, -1.0, 0.0)).astype(d.dtype)
+
+
 def _image_separation(xa, xb, length, xp=jnp):
     """xa - xb' for wrapped coordinates, xb' the periodic image of xb nearest to xa: the
-    image is taken first (xb + k L, k in {-1, 0, 1}) and then subtracted, the arithmetic of
+    image is taken first (xb + k L, `_image_count`) and then subtracted, the arithmetic of
     the stencil's image tables (`_candidate_coordinates`), so that the build, the sizing
     counts and `brute_force` round every pair alike."""
-    d = xa - xb
-    half = 0.5 * length
-    k = xp.where(d > half, 1.0, xp.where(d < -half, -1.0, 0.0)).astype(d.dtype)
-    return xa - (xb + k * length)
+    return xa - (xb + _image_count(xa - xb, length, xp) * length)
 
 
 def _overflow_geometry(cells_per_axis, box: Box, max_radius):
@@ -515,7 +525,7 @@ def _candidate_coordinates(coords, cand, cells_per_axis, box: Box):
     images lie at least L - 1.5 w away), so the table holds the very x_b + k L of
     `_image_separation`."""
     nc = tuple(cells_per_axis)
-    strides = np.cumprod((1,) + nc[::-1])[:-1][::-1]
+    strides = _strides(nc)
     rows = jnp.arange(int(np.prod(nc)) + 1, dtype=jnp.int32)  # the last: the empty cell
     widths = _cell_widths(nc, box)
     out = []
@@ -523,10 +533,7 @@ def _candidate_coordinates(coords, cand, cells_per_axis, box: Box):
         x = coords[d][cand]
         if on:
             centre = box.lower[d] + ((rows // int(strides[d])) % nc[d] + 0.5) * widths[d]
-            off = x - centre.astype(x.dtype)[:, None]
-            half = 0.5 * box.size[d]
-            k = jnp.where(off > half, -1.0, jnp.where(off < -half, 1.0, 0.0)).astype(x.dtype)
-            x = x + k * box.size[d]
+            x = x + _image_count(centre.astype(x.dtype)[:, None] - x, box.size[d]) * box.size[d]
         out.append(x)
     return out
 
@@ -740,11 +747,9 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         rs_fine = jnp.where(wide_s, 0.0, rs)
     else:
         xs_fine, rs_fine = xs, rs
-    tables, cand_id, xs, rs = materialise(
-        ([(_candidate_coordinates(xs_fine, cand, capacity.cells_per_axis, box), rs_fine[cand])],
-          ids[cand],
-         xs, rs),
-        n_cand[0] >= 0)
+    fine_table = (_candidate_coordinates(xs_fine, cand, capacity.cells_per_axis, box),
+                  rs_fine[cand])
+    tables, cand_id, xs, rs = materialise(([fine_table], ids[cand], xs, rs), n_cand[0] >= 0)
     # the particle itself is candidate t_self of its own cell (the centre stencil cell)
     iota = jnp.arange(n, dtype=jnp.int32)
     t_self = sten_begin[cell_s, nbr.shape[1] // 2] + iota - start[cell_s]
