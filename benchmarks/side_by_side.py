@@ -2,7 +2,7 @@
 
     python benchmarks/side_by_side.py [orszag-tang blast-wave brio-wu] [--anchor PATH]
                                       [--once] [--jspmhd-only] [--t-end T] [--resolution N]
-                                      [--timings]
+                                      [--timings] [--repeat K]
 
 For each problem it runs ndspmhd (the seed authors' Fortran SPMHD code, through the anchor
 script ``ndspmhd.sh orszag-tang|blast``, which builds it with gfortran and prints
@@ -19,6 +19,12 @@ Wall times on a shared machine are noisy: compare ratios from one invocation. Wi
 ``--timings`` it also prints the time table each jspmhd run ends with (`jspmhd._timing`):
 where a first run's seconds go (imports, setup, tracing, lowering, XLA compilation, the
 steps).
+
+The machine's speed can drift by 20-25% within minutes, and not alike for the two codes
+(ndspmhd's Orszag-Tang took 36 s in one invocation and 45 s in another). With ``--repeat K``
+each problem runs K rounds of (ndspmhd, jspmhd first run, jspmhd again), one after the
+other, and a last line gives the median ratio of the rounds and their range: a ratio from
+adjacent runs, not from runs minutes apart.
 """
 
 from __future__ import annotations
@@ -90,6 +96,60 @@ def run_jspmhd(problem: str, cache_dir: str, workdir: str, extra=()) -> dict:
             "table": "\n".join(table), "timings": parse_table(proc.stderr)}
 
 
+def _round(problem: str, anchor, args, extra) -> dict:
+    """One round: ndspmhd, then jspmhd with an empty cache, then again; prints its line."""
+    nd = ({"skipped": "not asked for"} if args.jspmhd_only
+          else run_ndspmhd(anchor, problem))
+    with tempfile.TemporaryDirectory() as cache, tempfile.TemporaryDirectory() as work:
+        cold = run_jspmhd(problem, cache, work, extra)
+        warm = None if args.once else run_jspmhd(problem, cache, work, extra)
+    if "wall" in nd:
+        ref = f"{nd['wall']:7.2f} s {nd['steps']:5d} st"
+    else:
+        ref = f"skipped ({nd['skipped']})"
+    line = (f"{problem:<12} ndspmhd {ref} | jspmhd first run {cold['wall']:7.2f} s "
+            f"{cold['steps']:5d} st (compile {cold['compile']:.1f} s)")
+    if warm is not None:
+        line += f" | again {warm['wall']:7.2f} s (compile {warm['compile']:.1f} s)"
+    if "wall" in nd:
+        line += f" | ratio {cold['wall'] / nd['wall']:.2f}"
+        if warm is not None:
+            line += f" / {warm['wall'] / nd['wall']:.2f}"
+    print(line, flush=True)
+    if args.timings:
+        for label, r in (("first run", cold), ("again", warm)):
+            if r is not None and r["table"]:
+                print(f"  jspmhd {label}:\n    " + r["table"].replace("\n", "\n    "),
+                      flush=True)
+    return dict(problem=problem, ndspmhd=nd, cold=cold, warm=warm)
+
+
+def _median(values: list[float]) -> float:
+    v = sorted(values)
+    mid = len(v) // 2
+    return v[mid] if len(v) % 2 else 0.5 * (v[mid - 1] + v[mid])
+
+
+def _summary(problem: str, rounds: list[dict]) -> str:
+    """The median (and range) over rounds of each wall and of the ratios jspmhd / ndspmhd
+    of the same round."""
+    def stat(values, fmt):
+        return (f"{fmt.format(_median(values))} [{fmt.format(min(values))}, "
+                f"{fmt.format(max(values))}]")
+
+    parts = [f"{problem:<12} median of {len(rounds)} rounds:"]
+    walls = {"ndspmhd": [r["ndspmhd"]["wall"] for r in rounds if "wall" in r["ndspmhd"]],
+             "first run": [r["cold"]["wall"] for r in rounds],
+             "again": [r["warm"]["wall"] for r in rounds if r["warm"] is not None]}
+    parts += [f"{k} {stat(v, '{:.2f}')} s" for k, v in walls.items() if v]
+    for label, key in (("ratio first run", "cold"), ("ratio again", "warm")):
+        ratios = [r[key]["wall"] / r["ndspmhd"]["wall"] for r in rounds
+                  if "wall" in r["ndspmhd"] and r[key] is not None]
+        if ratios:
+            parts.append(f"{label} {stat(ratios, '{:.2f}')}")
+    return " | ".join(parts)
+
+
 def main(argv=None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("problems", nargs="*", default=["orszag-tang", "blast-wave", "brio-wu"])
@@ -98,6 +158,9 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--jspmhd-only", action="store_true", help="do not run ndspmhd")
     ap.add_argument("--t-end", default=None, help="jspmhd end time (toy runs)")
     ap.add_argument("--resolution", default=None, help="jspmhd resolution (toy runs)")
+    ap.add_argument("--repeat", type=int, default=1, metavar="K",
+                    help="rounds of (ndspmhd, jspmhd, jspmhd again) per problem, interleaved; "
+                         "a last line gives the median ratios (default 1)")
     ap.add_argument("--timings", action="store_true",
                     help="also print each jspmhd run's time table (import, setup, run: "
                          "tracing, lowering, XLA compilation, cache loads, the rest)")
@@ -106,33 +169,14 @@ def main(argv=None) -> list[dict]:
              if v is not None for a in (k, str(v))]
     anchor = None if args.jspmhd_only else find_anchor(args.anchor)
 
+    if args.repeat < 1:
+        ap.error(f"--repeat: must be >= 1, got {args.repeat}")
     rows = []
     for problem in args.problems:
-        nd = ({"skipped": "not asked for"} if args.jspmhd_only
-              else run_ndspmhd(anchor, problem))
-        with tempfile.TemporaryDirectory() as cache, tempfile.TemporaryDirectory() as work:
-            cold = run_jspmhd(problem, cache, work, extra)
-            warm = None if args.once else run_jspmhd(problem, cache, work, extra)
-        row = dict(problem=problem, ndspmhd=nd, cold=cold, warm=warm)
-        rows.append(row)
-        if "wall" in nd:
-            ref = f"{nd['wall']:7.2f} s {nd['steps']:5d} st"
-        else:
-            ref = f"skipped ({nd['skipped']})"
-        line = (f"{problem:<12} ndspmhd {ref} | jspmhd first run {cold['wall']:7.2f} s "
-                f"{cold['steps']:5d} st (compile {cold['compile']:.1f} s)")
-        if warm is not None:
-            line += f" | again {warm['wall']:7.2f} s (compile {warm['compile']:.1f} s)"
-        if "wall" in nd:
-            line += f" | ratio {cold['wall'] / nd['wall']:.2f}"
-            if warm is not None:
-                line += f" / {warm['wall'] / nd['wall']:.2f}"
-        print(line, flush=True)
-        if args.timings:
-            for label, r in (("first run", cold), ("again", warm)):
-                if r is not None and r["table"]:
-                    print(f"  jspmhd {label}:\n    " + r["table"].replace("\n", "\n    "),
-                          flush=True)
+        rounds = [_round(problem, anchor, args, extra) for _ in range(args.repeat)]
+        rows.append(dict(rounds[0], rounds=rounds))
+        if args.repeat > 1:
+            print(_summary(problem, rounds), flush=True)
     return rows
 
 

@@ -47,6 +47,33 @@ def test_side_by_side_runs_at_toy_size(capsys):
             assert abs(parts - t["wall"]) <= 0.03, table
 
 
+def test_side_by_side_summary_is_the_median_of_same_round_ratios():
+    """``--repeat``'s last line: each ratio is taken within its round (jspmhd over the
+    ndspmhd run beside it), then the median and range over rounds; a round whose ndspmhd
+    was skipped gives walls but no ratio."""
+    side = _load("side_by_side")
+
+    def round_(nd, cold, warm):
+        return {"ndspmhd": {"wall": nd} if nd else {"skipped": "x"},
+                "cold": {"wall": cold}, "warm": None if warm is None else {"wall": warm}}
+
+    # ratios of the rounds: first 2.0, 1.0, 1.5 (median 1.5); again 0.5, 0.25, 0.75
+    line = side._summary("blast", [round_(10.0, 20.0, 5.0), round_(20.0, 20.0, 5.0),
+                                   round_(12.0, 18.0, 9.0)])
+    assert "median of 3 rounds" in line
+    assert "ndspmhd 12.00 [10.00, 20.00] s" in line
+    assert "first run 20.00 [18.00, 20.00] s" in line
+    assert "ratio first run 1.50 [1.00, 2.00]" in line
+    assert "ratio again 0.50 [0.25, 0.75]" in line
+    # the median of a pair is their mean; without ndspmhd there are no ratios
+    line = side._summary("bw", [round_(None, 3.0, 1.0), round_(None, 5.0, 2.0)])
+    assert "first run 4.00 [3.00, 5.00] s" in line and "again 1.50 [1.00, 2.00] s" in line
+    assert "ratio" not in line and "ndspmhd" not in line
+    # --once: no reruns, so no rerun ratio
+    line = side._summary("ot", [round_(10.0, 9.0, None), round_(10.0, 11.0, None)])
+    assert "ratio first run 1.00 [0.90, 1.10]" in line and "again" not in line
+
+
 def test_bench_devices_runs_at_toy_size(capsys):
     bench = _load("bench_devices")
     rows = bench.main(["--cases", "2d:12", "--dtypes", "float64", "--repeats", "1"])
