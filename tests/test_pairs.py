@@ -44,9 +44,11 @@ def test_gradient_through_blocked_pair_passes_equals_one_block():
     rematerialised in the backward pass): d(loss)/d(tensile_eps, x) of a 3-step run equal the
     single-block gradients to round-off (blocks of 100 rows: the `lax.map` path).
 
-    Compiled with XLA's default optimisation: at the level 0 of the default test run the two
+    Compiled at XLA's optimisation level 1: at the level 0 of the default test run the two
     position gradients differ by up to 3e-4 relative (with or without the remat; optimised
-    they agree to 1e-15), another level-0 miscompilation like the one in test_blast_3d."""
+    they agree to 1e-15), another level-0 miscompilation like the one in test_blast_3d.
+    Level 1 already agrees (9e-15 for eps, 2e-15 for x), as the default level 3 does, and
+    compiles the two gradients in 23 instead of 30 s."""
     particles, config = jspmhd.problems.orszag_tang(resolution=16, tensile_eps=0.5)
 
     def loss(eps, x, block_size):
@@ -55,7 +57,7 @@ def test_gradient_through_blocked_pair_passes_equals_one_block():
         return jax.numpy.sum(p.particles.v ** 2) + jax.numpy.sum(p.particles.energy)
 
     grad = jax.jit(jax.grad(loss, argnums=(0, 1)), static_argnums=2,
-                   compiler_options={"xla_backend_optimization_level": 3})
+                   compiler_options={"xla_backend_optimization_level": 1})
     grads = {b: grad(0.5, particles.x, b) for b in (10**6, 100)}
     for a, b in zip(jax.tree.leaves(grads[10**6]), jax.tree.leaves(grads[100])):
         a, b = np.asarray(a), np.asarray(b)
