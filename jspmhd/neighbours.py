@@ -81,6 +81,7 @@ __all__ = [
     "listed_counts",
     "size",
     "build",
+    "grid_fits",
     "grown_capacity",
     "reallocate",
     "update",
@@ -1295,6 +1296,27 @@ def reallocate(
     return build(cap, x, jnp.asarray(smoothing_length, dtype=x.dtype), box)
 
 
+def grid_fits(capacity: NeighbourCapacity, box: Box, radius: float,
+              margin: float = 1.0) -> bool:
+    """Whether the cell grid that ``capacity`` searches (the coarse one where it has two) is
+    still fine enough for a search radius: ``radius * margin`` below the cell width on every
+    axis of more than one cell (host side).
+
+    Args:
+        capacity: the `NeighbourCapacity`.
+        box: the `Box`.
+        radius: the search radius (support * (1 + skin) * h).
+        margin: a factor on the radius (e.g. the growth expected before the next regrid).
+
+    Returns:
+        True if the grid still fits.
+    """
+    cap = capacity
+    searched = cap.coarse_cells_per_axis if cap.two_grids else cap.cells_per_axis
+    widths = np.asarray(box.size, dtype=float) / np.asarray(searched, dtype=float)
+    return all(c == 1 or radius * margin < w for c, w in zip(searched, widths))
+
+
 def grown_capacity(
     capacity: NeighbourCapacity,
     positions,
@@ -1322,12 +1344,7 @@ def grown_capacity(
     x = np.asarray(positions)
     h = np.asarray(smoothing_length, dtype=x.dtype)
     radius = cap.radius_factor * float(np.max(h))
-    searched = cap.coarse_cells_per_axis if cap.two_grids else cap.cells_per_axis
-    widths = np.asarray(box.size, dtype=float) / np.asarray(searched, dtype=float)
-    keep = all(
-        c == 1 or radius * (1.0 + 4 * _WIDTH_TOL) < w
-        for c, w in zip(searched, widths)
-    )
+    keep = grid_fits(cap, box, radius, 1.0 + 4 * _WIDTH_TOL)
     quantile = 0.95 if cap.tail_rows > 0 else None
     if keep:
         return _sized_capacity(cap.cells_per_axis, x, h, box, cap.support, cap.skin,

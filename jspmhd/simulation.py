@@ -722,8 +722,6 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
             f"reaches half the periodic box between t = {float(start_t):.6g} and t = "
             f"{float(carry.t):.6g}; the flow has run away (check u >= 0, or try a smaller "
             "courant number)") from None
-    searched = cap.coarse_cells_per_axis if cap.two_grids else cap.cells_per_axis
-    widths = np.asarray(box.size, dtype=float) / np.asarray(searched, dtype=float)
     growth = stats.get("max_h_growth", 0.0)
     if growth >= cap.skin * (1 - 1e-6):
         # h outgrew the skin in one evaluation (a violent expansion, or a prediction far
@@ -741,8 +739,7 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
                        min_cell_width=seen_radius * _REGRID_MARGIN)
         return _with_capacity(config, new), new
     predicted = _predicted_margin(history, seen_radius, float(carry.t))
-    if any(c > 1 and seen_radius * max(predicted, 1 + 1e-6) >= w
-           for c, w in zip(searched, widths)):
+    if not _nb.grid_fits(cap, box, seen_radius, max(predicted, 1 + 1e-6)):
         # h outgrew the cells, or will before t_end: a coarser grid, sized afresh
         new = _nb.size(x, h, box, support=cap.support, skin=cap.skin,
                        capacity_multiplier=multiplier,

@@ -595,3 +595,21 @@ def test_sizing_headroom_for_occupancies_and_tail_rows():
     assert (grown.max_neighbours, grown.tail_rows) == (base.max_neighbours, base.tail_rows)
     with pytest.raises(ValueError, match="occupancy_multiplier"):
         nb.size(x, h, box, support=2.0, occupancy_multiplier=0.5)
+
+
+def test_grid_fits_compares_the_searched_cells_with_the_radius():
+    """`grid_fits`, the host's regrid decision (`reallocate` and the run driver): the radius
+    times the margin must stay below the width of the cells searched (the coarse grid's where
+    there are two) on every axis of more than one cell."""
+    box = Box(np.zeros(2), np.array([1.0, 2.0]), (True, False))
+    cap = nb.NeighbourCapacity(24, 8, (10, 1), support=2.0)  # cells 0.1 x 2.0
+    assert nb.grid_fits(cap, box, 0.099)
+    assert not nb.grid_fits(cap, box, 0.099, margin=1.02)  # 0.101 > 0.1
+    assert not nb.grid_fits(cap, box, 0.1)  # a radius equal to the width does not fit
+    assert nb.grid_fits(nb.NeighbourCapacity(24, 8, (1, 1), support=2.0), box, 5.0)
+    # two grids: the fine cells (0.1 wide) are searched only for small h; the coarse ones
+    # (0.25 x 0.5) decide
+    two = nb.NeighbourCapacity(24, 8, (10, 4), support=2.0, coarse_cells_per_axis=(4, 4),
+                               wide_rows=8, wide_candidates=8, coarse_candidates=8)
+    assert nb.grid_fits(two, box, 0.2) and not nb.grid_fits(two, box, 0.25)
+    assert not nb.grid_fits(two, box, 0.2, margin=1.3)  # 0.26 > 0.25
