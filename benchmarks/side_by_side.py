@@ -34,6 +34,7 @@ import os
 import pathlib
 import re
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -124,17 +125,11 @@ def _round(problem: str, anchor, args, extra) -> dict:
     return dict(problem=problem, ndspmhd=nd, cold=cold, warm=warm)
 
 
-def _median(values: list[float]) -> float:
-    v = sorted(values)
-    mid = len(v) // 2
-    return v[mid] if len(v) % 2 else 0.5 * (v[mid - 1] + v[mid])
-
-
 def _summary(problem: str, rounds: list[dict]) -> str:
     """The median (and range) over rounds of each wall and of the ratios jspmhd / ndspmhd
     of the same round."""
     def stat(values, fmt):
-        return (f"{fmt.format(_median(values))} [{fmt.format(min(values))}, "
+        return (f"{fmt.format(statistics.median(values))} [{fmt.format(min(values))}, "
                 f"{fmt.format(max(values))}]")
 
     parts = [f"{problem:<12} median of {len(rounds)} rounds:"]
@@ -165,12 +160,12 @@ def main(argv=None) -> list[dict]:
                     help="also print each jspmhd run's time table (import, setup, run: "
                          "tracing, lowering, XLA compilation, cache loads, the rest)")
     args = ap.parse_args(argv)
+    if args.repeat < 1:
+        ap.error(f"--repeat: must be >= 1, got {args.repeat}")
     extra = [a for k, v in (("--t-end", args.t_end), ("--resolution", args.resolution))
              if v is not None for a in (k, str(v))]
     anchor = None if args.jspmhd_only else find_anchor(args.anchor)
 
-    if args.repeat < 1:
-        ap.error(f"--repeat: must be >= 1, got {args.repeat}")
     rows = []
     for problem in args.problems:
         rounds = [_round(problem, anchor, args, extra) for _ in range(args.repeat)]
