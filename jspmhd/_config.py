@@ -112,6 +112,10 @@ class Config(eqx.Module):
             temporaries, few kernel launches; a multiple of 64 is taken as one row more,
             which keeps the block's temporaries out of each other's cache sets). Results
             depend on it at round-off level only (how XLA orders a row's sum).
+        decomposition: None (default: the arrays are evaluated as they are, on one device
+            or partitioned by XLA), or a `jspmhd.sharding.SlabDecomposition` (static): each
+            device evaluates its own slab of particles with the halos it receives (set by
+            `jspmhd.sharding.decompose`, as ``run(..., devices=N)`` does).
     """
 
     box: Box
@@ -141,6 +145,7 @@ class Config(eqx.Module):
     max_density_iterations: int = eqx.field(static=True, default=50)
     neighbours: Any = eqx.field(static=True, default=None)
     block_size: int | None = eqx.field(static=True, default=None)
+    decomposition: Any = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         self.validate()
@@ -245,7 +250,7 @@ class Config(eqx.Module):
                 out[f.name] = _registry_name(reg, value)
                 for g in dataclasses.fields(value):
                     out[f"{f.name}.{g.name}"] = _to_python(getattr(value, g.name))
-            elif f.name == "neighbours":
+            elif f.name in ("neighbours", "decomposition"):
                 continue
             else:
                 out[f.name] = _to_python(value)

@@ -72,17 +72,19 @@ __all__ = ["cleaning_speed", "cleaning_induction", "psi_rate", "cleaning_energy"
            "cleaning_dissipation"]
 
 
-def cleaning_speed(fast_speed: Array, overclean, kind: str = "local", free=None) -> Array:
+def cleaning_speed(fast_speed: Array, overclean, kind: str = "local", free=None,
+                   largest=jnp.max) -> Array:
     """The cleaning speed c_h, (N,).
 
     Args: fast_speed sqrt(c^2 + v_A^2), (N,); overclean (Phantom's overcleanfac, scalar);
     kind: ``"local"``, c_h,a = overclean * fast_speed_a (TPB16), or ``"global"``, the
-    largest value over the ``free`` (N,) bool particles for all (TP12).
+    largest value over the ``free`` (N,) bool particles for all (TP12); largest: the
+    reduction to that value (over every device's particles in a decomposition).
     """
     c_h = overclean * fast_speed
     if kind == "global":
         mask = jnp.ones(c_h.shape, bool) if free is None else free
-        c_h = jnp.broadcast_to(jnp.max(jnp.where(mask, c_h, 0.0)), c_h.shape)
+        c_h = jnp.broadcast_to(largest(jnp.where(mask, c_h, 0.0)), c_h.shape)
     return c_h
 
 

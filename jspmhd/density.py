@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
+from ._halo import LOCAL
 from ._pairs import block_pairs, gather, pair_geometry
 from .kernels import AbstractKernel
 
@@ -94,7 +95,7 @@ def _residual_dh(kernel, ndim, rows, m, hfact, h):
 
 def solve_smoothing_length(kernel: AbstractKernel, ndim: int, tolerance: float,
                            max_iterations: int, r, m: Array, m_b, hfact: Array, h0: Array,
-                           h_upper: Array):
+                           h_upper: Array, rows=LOCAL):
     """Solve for h by Newton-Raphson.
 
     Args:
@@ -105,6 +106,9 @@ def solve_smoothing_length(kernel: AbstractKernel, ndim: int, tolerance: float,
         hfact: scalar.
         h0: initial guess (N,).
         h_upper: largest h the neighbour list is valid for (N,); steps are clamped to it.
+        rows: which rows count in the stopping rule and the flags (`jspmhd._halo`; static,
+            default all: a device of a decomposition stops when every device's own rows
+            have converged, so that all take the same iterations as one device would).
 
     Returns:
         (h (N,), info (3,)): info = (iterations, bound on the max relative error of h left
@@ -112,7 +116,7 @@ def solve_smoothing_length(kernel: AbstractKernel, ndim: int, tolerance: float,
         quadratically),
         1.0 if some h sits at ``h_upper`` (h outgrew the list: it overflows) else 0.0).
     """
-    return _solve(kernel, ndim, tolerance, max_iterations, _rows(r, m_b), m, hfact, h0,
+    return _solve(kernel, ndim, tolerance, max_iterations, rows, _rows(r, m_b), m, hfact, h0,
                   h_upper)
 
 
@@ -121,8 +125,8 @@ def solve_smoothing_length(kernel: AbstractKernel, ndim: int, tolerance: float,
 _QUADRATIC = 10.0
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3))
-def _solve(kernel, ndim, tolerance, max_iterations, rows, m, hfact, h0, h_upper):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3, 4))
+def _solve(kernel, ndim, tolerance, max_iterations, own, rows, m, hfact, h0, h_upper):
     h0 = jnp.minimum(h0, h_upper)
 
     def step(h):
@@ -147,12 +151,12 @@ def _solve(kernel, ndim, tolerance, max_iterations, rows, m, hfact, h0, h_upper)
         # _QUADRATIC change^2 (no confirming iteration needed); elsewhere it is bounded by the
         # change itself, as for any contracting iteration
         quadratic = change <= _QUADRATIC * previous**2
-        error = jnp.max(jnp.where(quadratic, _QUADRATIC * change**2, change)).astype(h.dtype)
+        error = own.max(jnp.where(quadratic, _QUADRATIC * change**2, change)).astype(h.dtype)
         return h_new, change, it + 1, error
 
     init = (h0, jnp.zeros_like(h0), jnp.asarray(0), jnp.asarray(jnp.inf, dtype=h0.dtype))
     h, _, it, change = jax.lax.while_loop(cond, body, init)
-    at_upper = jnp.any(h >= h_upper * (1.0 - 1e-12))
+    at_upper = own.max((h >= h_upper * (1.0 - 1e-12)).astype(h.dtype)) > 0
     info = jnp.stack(
         [it.astype(h.dtype), change.astype(h.dtype), at_upper.astype(h.dtype)]
     )
@@ -160,10 +164,11 @@ def _solve(kernel, ndim, tolerance, max_iterations, rows, m, hfact, h0, h_upper)
 
 
 @_solve.defjvp
-def _solve_jvp(kernel, ndim, tolerance, max_iterations, primals, tangents):
+def _solve_jvp(kernel, ndim, tolerance, max_iterations, own, primals, tangents):
     rows, m, hfact, h0, h_upper = primals
     drows, dm, dhfact, _, _ = tangents
-    h, info = _solve(kernel, ndim, tolerance, max_iterations, rows, m, hfact, h0, h_upper)
+    h, info = _solve(kernel, ndim, tolerance, max_iterations, own, rows, m, hfact, h0,
+                     h_upper)
     dfdh = _residual_dh(kernel, ndim, rows, m, hfact, h)
     _, df = jax.jvp(lambda rows_, m_, hf_: _residual(kernel, ndim, rows_, m_, hf_, h),
                     (rows, m, hfact), (drows, dm, dhfact))
@@ -187,15 +192,16 @@ class DensityResult(eqx.Module):
     info: Array
 
 
-def density(kernel, ndim, r, m, m_b, hfact, h0, h_upper, *, tolerance, max_iterations):
+def density(kernel, ndim, r, m, m_b, hfact, h0, h_upper, *, tolerance, max_iterations,
+            own=LOCAL):
     """Solve h, then rho (eq. 12) and Omega_a = 1 + h_a/(nu rho_a) sum_b m_b dW_ab/dh_a.
 
-    Args: as `solve_smoothing_length` (r an (N, K) array or a `PairRows`). Returns:
-    `DensityResult`.
+    Args: as `solve_smoothing_length` (r an (N, K) array or a `PairRows`; ``own`` its
+    ``rows``). Returns: `DensityResult`.
     """
     rows = _rows(r, m_b)
     h, info = solve_smoothing_length(
-        kernel, ndim, tolerance, max_iterations, rows, m, None, hfact, h0, h_upper
+        kernel, ndim, tolerance, max_iterations, rows, m, None, hfact, h0, h_upper, own
     )
     rho = density_sum(kernel, ndim, rows, m, None, h)
     dw_self = kernel.dh(jnp.zeros_like(h), h, ndim)
@@ -223,13 +229,14 @@ def density_on_list(x: Array, m: Array, idx: Array, h0: Array, config, *, skin=N
     return pairs, m_b, _density_with(config, PairRows.dense(pairs.r, m_b), m, h0, skin)
 
 
-def _density_with(config, rows: PairRows, m: Array, h0: Array, skin) -> DensityResult:
+def _density_with(config, rows: PairRows, m: Array, h0: Array, skin,
+                  own=LOCAL) -> DensityResult:
     """`density` with the config's kernel, hfact and iteration settings (the tolerance at the
     precision of the rows), looking for h below ``h0 (1 + skin)``."""
     return density(config.kernel, config.box.ndim, rows, m, None, config.hfact, h0,
                    h0 * (1.0 + skin), tolerance=tolerance_for(config.density_tolerance,
                                                               rows.r.dtype),
-                   max_iterations=config.max_density_iterations)
+                   max_iterations=config.max_density_iterations, own=own)
 
 
 def unconverged(config, info: Array, overflow) -> Array:
@@ -238,11 +245,12 @@ def unconverged(config, info: Array, overflow) -> Array:
     return (info[1] > tolerance_for(config.density_tolerance, info.dtype)) & ~overflow
 
 
-def density_on_rows(x: Array, m: Array, nlist, h0: Array, config, *, skin=None):
+def density_on_rows(x: Array, m: Array, nlist, h0: Array, config, *, skin=None, own=LOCAL):
     """The h/rho solve of positions on a `jspmhd.neighbours.NeighbourList`, main and tail rows
     (no pair is evaluated for the padding of the narrower main rows).
 
-    Args: as `density_on_list`, with the list instead of its indices.
+    Args: as `density_on_list`, with the list instead of its indices; ``own``: the rows
+        that count in the stopping rule (`solve_smoothing_length`'s ``rows``).
 
     Returns: the `DensityResult`.
     """
@@ -255,4 +263,4 @@ def density_on_rows(x: Array, m: Array, nlist, h0: Array, config, *, skin=None):
         r_t, mb_t = tail.r, jnp.where(tail.mask, gather(m, nlist.tail_idx), 0.0)
     rows = PairRows(r=main.r, m_b=jnp.where(main.mask, gather(m, nlist.idx), 0.0), tail_r=r_t,
                     tail_m_b=mb_t, tail_ids=nlist.tail_ids, tail_slot=nlist.tail_slot())
-    return _density_with(config, rows, m, h0, skin)
+    return _density_with(config, rows, m, h0, skin, own)

@@ -9,6 +9,8 @@ correction (14-15), the dissipation terms and the switch rates. The formulas liv
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -19,6 +21,7 @@ from . import _pairs as _blocks
 from . import neighbours as _nb
 from ._checks import OVERFLOW, checked, is_concrete
 from ._config import Config
+from ._halo import LOCAL, SlabRows
 from ._pairs import Pairs, as_columns, dot, gather, gather_vector, safe_sqrt
 from ._state import Particles
 from .cleaning import cleaning_induction, cleaning_speed, psi_rate
@@ -106,14 +109,15 @@ def internal_energy(particles: Particles, rho: Array) -> Array:
     )
 
 
-def _flag_outgrown_list(particles, nlist, dens):
+def _flag_outgrown_list(particles, nlist, dens, rows=LOCAL):
     """The list ``nlist`` (built for ``particles.h``) marked ``overflow`` if the h solve
     ``dens`` stopped at the upper bound of its skin, with ``max_h_growth`` the largest
     relative growth of h beyond the h the list was built for. The step is then not taken and
     the host re-allocates a wider skin (`jspmhd.simulation`); a rebuild inside the
     evaluation would cover this too, but it doubles the density solve's compiled code for a
-    case that the 3% skin makes rare (measured growths: <= 1.9% in the standard runs)."""
-    growth = jnp.max(jax.lax.stop_gradient(dens.h) / particles.h) - 1.0
+    case that the 3% skin makes rare (measured growths: <= 1.9% in the standard runs).
+    ``rows``: the own rows (`jspmhd._halo`; the growth is over them, this device's)."""
+    growth = jnp.max(rows.own(jax.lax.stop_gradient(dens.h) / particles.h)) - 1.0
     return eqx.tree_at(lambda n: (n.overflow, n.max_h_growth), nlist,
                        (nlist.overflow | (dens.info[2] > 0),
                         growth.astype(nlist.max_h_growth.dtype)))
@@ -135,16 +139,21 @@ _UNCONVERGED = ("density: the smoothing-length iteration did not converge (h = h
                 "positions)")
 
 
-def _solved_state(particles: Particles, config: Config) -> dict:
+def _solved_state(particles: Particles, config: Config, rows=LOCAL) -> dict:
     """Stage 1 of an evaluation: neighbour list, h and rho (with the convergence check), and
     the per-particle quantities the pair passes use (a dict of (N,) / (N, 3) arrays, plus
-    ``nlist`` and ``density``)."""
+    ``nlist`` and ``density``). ``rows``: the rows this device owns (`jspmhd._halo`); the
+    halo rows of h, rho and Omega are then their owners' (the check is the caller's)."""
     cap = config.neighbours
     nlist = _nb.build(cap, particles.x, particles.h, config.box)
-    dens = density_on_rows(particles.x, particles.m, nlist, particles.h, config)
-    nlist = _flag_outgrown_list(particles, nlist, dens)
+    dens = density_on_rows(particles.x, particles.m, nlist, particles.h, config, own=rows)
+    nlist = _flag_outgrown_list(particles, nlist, dens, rows)
+    if rows.sharded:  # the halo rows' h, rho, Omega from their owners (full neighbourhoods)
+        solved = rows.refresh(jnp.stack([dens.h, dens.rho, dens.omega], axis=-1))
+        dens = dataclasses.replace(dens, h=solved[:, 0], rho=solved[:, 1],
+                                   omega=solved[:, 2])
     h = dens.h
-    if config.checks == "raise":
+    if config.checks == "raise" and not rows.sharded:
         h = eqx.error_if(
             h,
             unconverged(config, dens.info, nlist.overflow),
@@ -176,9 +185,12 @@ def _used_acceleration(config: Config, acceleration):
     return jnp.asarray(acceleration)
 
 
-def _gradient_pass(particles: Particles, config: Config, st: dict, acceleration=None):
+def _gradient_pass(particles: Particles, config: Config, st: dict, acceleration=None,
+                   rows=LOCAL):
     """Stage 2: the SPH gradient estimates (pair pass) and the switches. ``acceleration``
     (N, 3): the previous step's, for a switch that uses d(div v)/dt (None: zero).
+    ``rows``: the own rows (`jspmhd._halo`); the halo rows of the switch values are then
+    their owners'.
 
     Returns: (`Gradients`, `SwitchInputs`, (alpha, alpha_B, alpha_u), their rates)."""
     kernel, box, ndim = config.kernel, config.box, particles.ndim
@@ -215,6 +227,9 @@ def _gradient_pass(particles: Particles, config: Config, st: dict, acceleration=
     alpha, dalpha = config.viscosity.evaluate(particles.alpha, inputs)
     alpha_B, dalpha_B = config.resistivity.evaluate(particles.alpha_B, inputs)
     alpha_u, dalpha_u = config.conductivity.evaluate(particles.alpha_u, inputs)
+    if rows.sharded:
+        alphas = rows.refresh(jnp.stack([alpha, alpha_B, alpha_u], axis=-1))
+        alpha, alpha_B, alpha_u = alphas[:, 0], alphas[:, 1], alphas[:, 2]
 
     return grads, inputs, (alpha, alpha_B, alpha_u), (dalpha, dalpha_B, dalpha_u)
 
@@ -312,13 +327,23 @@ def _force_pass(particles: Particles, config: Config, st: dict, alphas) -> dict:
 
 
 def _derivatives(particles: Particles, config: Config, acceleration=None) -> Derivatives:
-    st = _solved_state(particles, config)
-    grads, inputs, alphas, rates = _gradient_pass(particles, config, st, acceleration)
+    decomposition = getattr(config, "decomposition", None)
+    if decomposition is None:
+        return _evaluate(particles, config, acceleration)
+    return _sharded_derivatives(particles, config, acceleration, decomposition)
+
+
+def _evaluate(particles: Particles, config: Config, acceleration=None,
+              rows=LOCAL) -> Derivatives:
+    """The right-hand side on the rows of ``particles`` (``rows``: which of them this device
+    owns, `jspmhd._halo`; its fields are then on all local rows, right on the own ones)."""
+    st = _solved_state(particles, config, rows)
+    grads, inputs, alphas, rates = _gradient_pass(particles, config, st, acceleration, rows)
     alpha, alpha_B, alpha_u = alphas
     dalpha, dalpha_B, dalpha_u = rates
     cleaning = config.cleaning != "none"
     c_h = (cleaning_speed(inputs.fast_speed, config.cleaning_overclean, config.cleaning_speed,
-                          ~particles.fixed) if cleaning else jnp.zeros_like(st["h"]))
+                          ~particles.fixed, rows.max) if cleaning else jnp.zeros_like(st["h"]))
     if cleaning:
         st = dict(st, psi=c_h * particles.psi)
     out = _force_pass(particles, config, st, alphas)
@@ -348,7 +373,7 @@ def _derivatives(particles: Particles, config: Config, acceleration=None) -> Der
     dt_force = config.force_factor * jnp.sqrt(h / jnp.where(accel > 0, accel, 1.0))
     dt_force = jnp.where(accel > 0, dt_force, jnp.inf)
     free = ~particles.fixed
-    dt = jnp.min(jnp.where(free, jnp.minimum(dt_cour, dt_force), jnp.inf))
+    dt = rows.min(jnp.where(free, jnp.minimum(dt_cour, dt_force), jnp.inf))
 
     zero_fixed = lambda a: jnp.where(  # noqa: E731
         free.reshape((-1,) + (1,) * (a.ndim - 1)), a, 0.0
@@ -364,6 +389,69 @@ def _derivatives(particles: Particles, config: Config, acceleration=None) -> Der
         alpha=alpha, alpha_B=alpha_B, alpha_u=alpha_u, gradients=grads, dt=dt,
         neighbours=nlist, overflow=nlist.overflow, density_info=dens.info,
     )
+
+
+# the fields of `Derivatives` that are not per particle
+_SCALAR_FIELDS = ("dt", "overflow", "density_info", "neighbours")
+# the per-row arrays of a `NeighbourList` (the rest are scalar statistics)
+_LIST_ROWS = ("idx", "count", "tail_ids", "tail_idx")
+
+
+def _sharded_derivatives(particles: Particles, config: Config, acceleration,
+                         decomposition) -> Derivatives:
+    """`_evaluate` in a slab decomposition (`jspmhd.sharding.SlabDecomposition`): each
+    device evaluates its own particles with the halos it receives (`jspmhd._halo.SlabRows`)
+    inside ``jax.shard_map``; the time step and the list statistics are reduced over the
+    devices, and the list also overflows where the halo falls short of the search radius.
+    The returned ``neighbours`` holds each device's local list, its rows concatenated (local
+    indices: a diagnostic, not a global list)."""
+    from jax.sharding import PartitionSpec as P
+
+    mesh, axis = decomposition.mesh, decomposition.axis_name
+    devices = mesh.devices.size
+    n_own = particles.n // devices
+    if particles.n % devices or not 1 <= decomposition.halo_rows <= n_own // 2:
+        raise ValueError(
+            f"decomposition: {particles.n} particles over {devices} devices with halos of "
+            f"{decomposition.halo_rows} rows; the count must split evenly and the halos be "
+            f"1 to {n_own // 2} rows (use jspmhd.sharding.decompose)")
+    rows = SlabRows(axis_name=axis, devices=devices, n_own=n_own,
+                    halo=decomposition.halo_rows)
+    has_acceleration = acceleration is not None
+
+    def body(p_own, cfg, acc_own):
+        local = jax.tree.map(rows.extend, p_own)
+        acc = rows.extend(acc_own) if has_acceleration else None
+        d = _evaluate(local, cfg, acc, rows)
+        nlist = d.neighbours
+        radius = cfg.neighbours.radius_factor * rows.all_max(jnp.max(p_own.h))
+        short = rows.shortfall(p_own.x, radius, cfg.box)
+        stats = {f.name: getattr(nlist, f.name) for f in dataclasses.fields(nlist)
+                 if f.name not in _LIST_ROWS + ("capacity",)}
+        stats["overflow"] = (stats["overflow"] | (short > 0)).astype(jnp.int32)
+        stats["max_halo_shortfall"] = short.astype(stats["max_halo_shortfall"].dtype)
+        stats = {k: rows.all_max(v) for k, v in stats.items()}
+        per_row = {f.name: jax.tree.map(rows.own, getattr(d, f.name))
+                   for f in dataclasses.fields(d) if f.name not in _SCALAR_FIELDS}
+        list_rows = {k: getattr(nlist, k) for k in _LIST_ROWS}
+        scalars = dict(dt=d.dt, density_info=d.density_info, stats=stats)
+        return per_row, list_rows, scalars
+
+    specs_in = (P(axis), P(), P(axis) if has_acceleration else P())
+    mapped = jax.shard_map(body, mesh=mesh, in_specs=specs_in,
+                           out_specs=(P(axis), P(axis), P()), check_vma=False)
+    per_row, list_rows, scalars = mapped(particles, config,
+                                         acceleration if has_acceleration else jnp.zeros(()))
+    stats = dict(scalars["stats"])
+    overflow = stats.pop("overflow") > 0
+    nlist = _nb.NeighbourList(capacity=config.neighbours, overflow=overflow, **list_rows,
+                              **stats)
+    h = per_row.pop("h")
+    if config.checks == "raise":
+        h = eqx.error_if(h, unconverged(config, scalars["density_info"], overflow),
+                         _UNCONVERGED)
+    return Derivatives(h=h, dt=scalars["dt"], overflow=overflow,
+                       density_info=scalars["density_info"], neighbours=nlist, **per_row)
 
 
 _derivatives_jit = eqx.filter_jit(_derivatives)

@@ -280,6 +280,10 @@ class NeighbourList(eqx.Module):
         max_h_growth: float scalar, the largest relative growth of h beyond the h the list
             was built for, in a density solve on it (0 from `build`; set by
             `jspmhd.equations`). A value at ``skin`` means the solve was stopped by the skin.
+        max_halo_shortfall: float scalar, in a slab decomposition over several devices
+            (`jspmhd.sharding`) how far the halo falls short of the search radius (> 0: a
+            neighbour may be on a device that is not seen, the list overflows and the
+            particles are re-sorted); 0 from `build`.
     """
 
     idx: Array
@@ -297,6 +301,7 @@ class NeighbourList(eqx.Module):
     max_wide_candidates: Array
     max_coarse_candidates: Array
     max_h_growth: Array
+    max_halo_shortfall: Array
 
     @property
     def mask(self) -> Array:
@@ -898,6 +903,7 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         max_wide_candidates=extra.get("max_wide_candidates", zero),
         max_coarse_candidates=extra.get("max_coarse_candidates", zero),
         max_h_growth=jnp.zeros((), h.dtype),
+        max_halo_shortfall=jnp.zeros((), h.dtype),
     )
 
 
@@ -1403,4 +1409,5 @@ def brute_force(positions, smoothing_length, box: Box, *, support: float,
         max_wide_candidates=jnp.asarray(0, jnp.int32),
         max_coarse_candidates=jnp.asarray(0, jnp.int32),
         max_h_growth=jnp.zeros((), h.dtype),
+        max_halo_shortfall=jnp.zeros((), h.dtype),
     )
