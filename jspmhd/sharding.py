@@ -21,6 +21,7 @@ the shards).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Sequence
 
@@ -28,8 +29,11 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-__all__ = ["PARTICLE_AXIS", "initialize", "is_main_process", "particle_mesh",
-           "shard_particles", "to_host"]
+from ._halo import spans, unseen_gap
+
+__all__ = ["PARTICLE_AXIS", "SlabDecomposition", "decompose", "halo_rows_for",
+           "initialize", "is_main_process", "particle_mesh", "shard_particles",
+           "spatial_order", "to_host"]
 
 PARTICLE_AXIS = "particles"
 
@@ -153,3 +157,163 @@ def to_host(tree):
         return np.asarray(multihost_utils.process_allgather(a, tiled=True))
 
     return jax.tree.map(host, tree)
+
+
+# the halo is sized for this factor times the search radius, so that particles may drift
+# and h grow that much before the particles are re-sorted
+HALO_MARGIN = 2.0
+# the growth of the halos where a re-sort needs more rows than they have
+_HALO_GROWTH = 1.25
+# the margins tried where HALO_MARGIN does not fit in a slab
+_MARGINS = (HALO_MARGIN, 1.5, 1.25, 1.1)
+
+
+@dataclasses.dataclass(frozen=True)
+class SlabDecomposition:
+    """The particles split into slabs along axis 0 over a one-axis mesh, with halos
+    (static: the `jspmhd.Config` field ``decomposition``; see `decompose`).
+
+    Attributes:
+        mesh: the one-axis `jax.sharding.Mesh` (`particle_mesh`).
+        halo_rows: H, the rows each device receives from each of the two devices beside it:
+            the last H particles of the one before it and the first H of the one after it
+            (in the order of `spatial_order`).
+        sort_cells: the cells of `spatial_key` that the particles are sorted on.
+    """
+
+    mesh: Mesh
+    halo_rows: int
+    sort_cells: tuple[int, ...]
+
+    @property
+    def axis_name(self) -> str:
+        return self.mesh.axis_names[0]
+
+    @property
+    def devices(self) -> int:
+        return int(self.mesh.devices.size)
+
+
+def sort_cells(box, width: float) -> tuple[int, ...]:
+    """The cells of the slab order (`spatial_key`) per axis: ``width`` (the search radius)
+    wide on every axis but axis 0, where they are a quarter of it (host; static)."""
+    widths = np.full(len(box.periodic), float(width))
+    widths[0] /= 4
+    return tuple(int(c) for c in np.maximum(
+        (np.asarray(box.size, np.float64) / widths).astype(np.int64), 1))
+
+
+def spatial_key(positions, box, cells: tuple[int, ...], xp=np):
+    """The cell of each particle in the slab order: on the grid of ``cells``
+    (`sort_cells`), numbered row-major with axis 0 slowest. Args: positions (N, ndim);
+    box: the `jspmhd.Box`; cells; xp: numpy or jax.numpy (the same numbers either way).
+    Returns: (N,) int."""
+    cells = np.asarray(cells, np.int64)
+    frac = (positions - xp.asarray(box.lower)) / xp.asarray(box.size)
+    frac = xp.where(xp.asarray(box.periodic), frac - xp.floor(frac), frac)
+    index = xp.clip((frac * xp.asarray(cells, frac.dtype)).astype(
+        np.int64 if xp is np else int), 0, cells - 1)
+    strides = np.cumprod(np.concatenate([cells[1:], [1]])[::-1])[::-1]
+    return xp.sum(index * xp.asarray(strides), axis=-1)
+
+
+def spatial_order(positions, box, width: float, ids=None) -> np.ndarray:
+    """The permutation that sorts particles into slabs along axis 0: by `spatial_key`,
+    then by ``ids`` (N,) (default: the index), so that the order depends only on the
+    positions and the ids, not on the order the particles come in.
+
+    Contiguous blocks of the sorted particles are slabs of axis 0 (a device's block), the
+    first and last rows of a block are its edges to within a quarter of ``width``, and
+    particles of one cell are together in memory. Args: positions (N, ndim); box: the
+    `jspmhd.Box`; width > 0; ids. Returns: (N,) int.
+    """
+    x = np.asarray(positions, dtype=np.float64)
+    ids = np.arange(x.shape[0]) if ids is None else np.asarray(ids)
+    return np.lexsort((ids, spatial_key(x, box, sort_cells(box, width))))
+
+
+def _shortfall(x0, devices: int, halo: int, length: float, periodic: bool,
+               radius: float) -> float:
+    """`jspmhd._halo.SlabRows.shortfall` on the host: x0 (N,) axis-0 coordinates in device
+    order."""
+    blocks = np.asarray(x0, np.float64).reshape(devices, -1)
+    every = np.stack([spans(b, halo, length, periodic) for b in blocks])
+    return float(radius - min(unseen_gap(every, i, devices, length, periodic)
+                              for i in range(devices)))
+
+
+def halo_rows_for(positions, smoothing_length, box, devices: int, radius_factor: float,
+                  margin: float = HALO_MARGIN) -> int:
+    """The fewest halo rows that let every device see every particle within ``margin``
+    search radii (``radius_factor`` max h) of its own, for particles in slab order.
+
+    Args: positions (N, ndim) in the order of `spatial_order`; smoothing_length (N,); box;
+        devices D (N divisible by D); radius_factor: the search radius over h; margin.
+
+    Returns: H (1 <= H <= N / 2D), rounded up to a multiple of 8 where that fits.
+
+    Raises: ValueError where no H fits (slabs thinner than the search radius: fewer
+        devices, or more particles per device, are needed).
+    """
+    x0 = np.asarray(positions)[:, 0]
+    n_own = x0.shape[0] // devices
+    radius = margin * radius_factor * float(np.max(np.asarray(smoothing_length)))
+    length, periodic = float(np.asarray(box.size)[0]), bool(box.periodic[0])
+    top = n_own // 2
+    if top < 1 or _shortfall(x0, devices, top, length, periodic, radius) > 0:
+        raise ValueError(
+            f"devices: {devices} slabs of {n_own} particles are too thin for halos of "
+            f"{margin:g} search radii ({radius:.3g}) along axis 0; use fewer devices")
+    lo, hi = 0, top  # shortfall(hi) <= 0 < shortfall(lo) (no halo: the neighbours unseen)
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if _shortfall(x0, devices, mid, length, periodic, radius) > 0:
+            lo = mid
+        else:
+            hi = mid
+    return min(-(-hi // 8) * 8, top)
+
+
+def decompose(particles, config, devices, halo_rows: int | None = None, ids=None):
+    """Particles and config of a slab decomposition over ``devices``: the particles sorted
+    (`spatial_order`) and sharded (`shard_particles`), the config with its
+    ``decomposition`` (`SlabDecomposition`, halos from `halo_rows_for`).
+
+    Args: particles; config (``config.neighbours`` set); devices: as in `particle_mesh`;
+        halo_rows: the halos so far: kept where they are at least the rows needed now
+            (a re-sort then needs no new compile), else grown to 1.25 times those.
+        ids: (N,) the particles' ids, which order the particles of one cell (default: the
+            index).
+
+    Returns: (particles, config, order): ``order`` (N,) the permutation applied
+        (``particles_sorted = particles[order]``). A `jspmhd.simulate` on them reports
+        ``overflow`` where a particle drifts out of the halos' reach (``neighbour_stats``
+        ``max_halo_shortfall`` > 0): decompose its state again (`jspmhd.run` does that).
+    """
+    mesh = particle_mesh(devices)
+    count = int(mesh.devices.size)
+    host = to_host(particles)
+    cap = config.neighbours
+    radius = cap.radius_factor * float(np.max(host.h))
+    order = spatial_order(host.x, config.box, radius, ids)
+    n = int(host.x.shape[0])
+    sorted_ = jax.tree.map(lambda a: a[order] if np.ndim(a) and a.shape[0] == n else a, host)
+    if count == 1:
+        return shard_particles(sorted_, mesh), config, order
+    if n % count:
+        raise ValueError(f"devices: {n} particles do not split evenly over {count} devices; "
+                         f"use a device count that divides {n}")
+    for margin in _MARGINS:  # the widest margin that fits (thin slabs: re-sorted more often)
+        try:
+            halo = halo_rows_for(sorted_.x, sorted_.h, config.box, count, cap.radius_factor,
+                                 margin)
+            break
+        except ValueError:
+            if margin == _MARGINS[-1]:
+                raise
+    if halo_rows is not None:  # never fewer (no recompile), and room to grow
+        halo = (halo_rows if halo_rows >= halo
+                else min(-(-int(_HALO_GROWTH * halo) // 8) * 8, n // count // 2))
+    config = config.replace(decomposition=SlabDecomposition(mesh, halo,
+                                                            sort_cells(config.box, radius)))
+    return shard_particles(sorted_, mesh), config, order

@@ -100,6 +100,8 @@ class _Carry(eqx.Module):
     row: dict
     unconverged: Array
     pending: Array
+    ids: Array | None = None  # (N,) in a slab decomposition: each row's particle's index in
+    #                           the input order (None: the rows are in input order)
 
 
 class SimulationResult(eqx.Module):
@@ -206,6 +208,7 @@ def _make_carry(particles, rates, deriv, config, t, step, dt, previous=None) -> 
         step=jnp.asarray(step, jnp.int32), div_B=deriv.gradients.div_B, overflow=overflow,
         nb_stats=stats, row=_row(particles, config, deriv, t, step, dt),
         unconverged=unconverged, pending=jnp.zeros((), bool),
+        ids=None if previous is None else previous.ids,
     )
 
 
@@ -660,6 +663,79 @@ def _on_devices(carry: _Carry, devices, n: int) -> _Carry:
     return shard_particles(carry, devices, n=n)
 
 
+def _permuted(tree, order, n: int):
+    """Every array of ``tree`` with leading axis ``n`` taken in ``order`` (on the host), the
+    rest as it is."""
+    from .sharding import to_host
+
+    return jax.tree.map(lambda a: a[order] if np.ndim(a) and a.shape[0] == n else a,
+                        to_host(tree))
+
+
+def _per_particle(carry: _Carry):
+    """The per-particle parts of a loop state: (particles, rates, div_B, ids)."""
+    return carry.particles, carry.rates, carry.div_B, carry.ids
+
+
+def _in_input_order(carry: _Carry) -> _Carry:
+    """``carry`` with its rows in input order (on the host; as it is where it has no
+    ``ids``): what the files, the callback and the caller see."""
+    if carry.ids is None:
+        return carry
+    from .sharding import to_host
+
+    n = carry.ids.shape[0]
+    back = np.argsort(to_host(carry.ids))
+    particles, rates, div_B, _ = _permuted(_per_particle(carry), back, n)
+    return dataclasses.replace(carry, particles=particles, rates=rates, div_B=div_B,
+                               ids=None)
+
+
+@eqx.filter_jit
+def _resort_jit(carry: _Carry, config: Config) -> _Carry:
+    """``carry`` re-sorted into the slab order on the devices (`jspmhd.sharding.spatial_key`
+    on ``config.decomposition``'s cells, then the ids: the order depends only on the state),
+    so that each device's first and last rows are again its particles nearest to the devices
+    beside it. XLA gathers the keys and the per-particle state for the sort: a re-sort, not a
+    step, holds the whole state on each device for a moment."""
+    from .sharding import spatial_key
+
+    dec = config.decomposition
+    key = spatial_key(carry.particles.x, config.box, dec.sort_cells, jnp)
+    perm = jnp.lexsort((carry.ids, key))
+    n = carry.ids.shape[0]
+    particles, rates, div_B, ids = jax.tree.map(
+        lambda a: a[perm] if a.ndim and a.shape[0] == n else a, _per_particle(carry))
+    return dataclasses.replace(carry, particles=particles, rates=rates, div_B=div_B, ids=ids)
+
+
+def _redecomposed(carry: _Carry, config: Config, say) -> tuple[_Carry, Config]:
+    """``carry`` sorted into slabs on the host with halos sized afresh
+    (`jspmhd.sharding.decompose`), where a re-sort on the devices was not enough."""
+    from .sharding import decompose, shard_particles
+
+    mesh, halo = config.decomposition.mesh, config.decomposition.halo_rows
+    carry = _in_input_order(carry)
+    n = carry.particles.n
+    particles, config, perm = decompose(carry.particles, config.replace(decomposition=None),
+                                        mesh, halo_rows=halo)
+    particles, rates, div_B, _ = _permuted(_per_particle(carry), perm, n)
+    carry = dataclasses.replace(carry, particles=particles, rates=rates, div_B=div_B,
+                                ids=np.asarray(perm, np.int32))
+    carry = shard_particles(carry, mesh, n=n)
+    if config.decomposition.halo_rows != halo:
+        say(f"sharding: halos grown to {config.decomposition.halo_rows} rows (from {halo}) "
+            f"at t = {float(carry.t):.6g}")
+    return carry, config
+
+
+def _with_ids(carry: _Carry, ids) -> _Carry:
+    """``carry`` with the ids of a slab decomposition (None: none)."""
+    if ids is None:
+        return carry
+    return dataclasses.replace(carry, ids=jnp.asarray(ids, jnp.int32))
+
+
 def _restart_carry(integrator, particles, config, rates, t, step, div_B) -> _Carry:
     """A loop state from stored values (the diagnostics row is a placeholder)."""
     return _placeholder_carry(integrator, particles, config, t, step, rates=rates,
@@ -792,6 +868,11 @@ def _with_capacity(config: Config, capacity) -> Config:
     return astype(config.replace(neighbours=capacity), dtype)
 
 
+def _halo_short(carry: _Carry) -> bool:
+    """Whether a slab decomposition's halo fell short of a neighbour (`jspmhd._halo`)."""
+    return float(carry.nb_stats.get("max_halo_shortfall", 0.0)) > 0
+
+
 def _describe(cap) -> str:
     tail = (f" + {cap.tail_rows} tail rows of {cap.tail_neighbours}" if cap.tail_rows else "")
     coarse = (f" + {cap.wide_rows} wide rows on {'x'.join(map(str, cap.coarse_cells_per_axis))}"
@@ -840,8 +921,11 @@ def _write(writer, carry: _Carry, config: Config, rows: dict, on_written=None) -
     """The snapshot of ``carry`` and the diagnostics rows since the last one (written in the
     writer's background thread; a failed write is raised as one OSError that says what the
     output still holds). With several processes every one calls it (the shards are gathered)
-    and only process 0, the one with a ``writer``, writes."""
-    if jax.process_count() > 1:
+    and only process 0, the one with a ``writer``, writes. The file holds the particles in
+    input order (`_in_input_order`)."""
+    if carry.ids is not None:
+        carry = _in_input_order(carry)
+    elif jax.process_count() > 1:
         from .sharding import to_host
 
         carry = to_host(carry)
@@ -901,9 +985,14 @@ def run(
         metadata: extra JSON-serialisable root attributes of the file (e.g. the problem
             parameters).
         devices: run on several devices: a count, a sequence of devices or a one-axis mesh
-            (`jspmhd.sharding.particle_mesh`); the particle axis is sharded over them (N must
-            split evenly) and the result equals the single-device run to round-off. None
-            (default): the arrays stay where they are (one device, or the user's sharding).
+            (`jspmhd.sharding.particle_mesh`). With more than one the particles are sorted
+            into slabs along axis 0, one per device (N must split evenly), and each device
+            evaluates its own with halos from the devices beside it
+            (`jspmhd.sharding.decompose`); where a particle drifts out of the halos' reach
+            they are re-sorted on the devices (and the halos grown where that is not
+            enough). The files, the callback and the result hold the particles in input
+            order, and equal the single-device run's to round-off. None (default):
+            the arrays stay where they are (one device, or the user's sharding).
 
     Returns:
         (final particles, diagnostics time series: dict of numpy arrays, one row per step plus
@@ -917,10 +1006,19 @@ def run(
     integrator = get_integrator(integrator)
     config = _prepare(particles, config)
     check_particles(particles, config)
+    restart = _restart or {}
+    ids = None  # a slab decomposition's order (see _Carry.ids)
     if devices is not None:
-        from .sharding import shard_particles
+        from .sharding import decompose, particle_mesh, shard_particles
 
-        particles = shard_particles(particles, devices)
+        devices = particle_mesh(devices)
+        if devices.devices.size > 1:
+            particles, config, ids = decompose(particles, config, devices)
+            if restart:
+                restart = dict(restart, rates=_permuted(restart["rates"], ids, particles.n),
+                               div_B=_permuted(restart["div_B"], ids, particles.n))
+        else:
+            particles = shard_particles(particles, devices)
     if jax.process_index() != 0:  # process 0 reports for all
         log, progress = None, False
     dtype = particles.x.dtype
@@ -928,7 +1026,6 @@ def run(
     if steps_per_chunk < 1:
         raise ValueError(f"steps_per_chunk: must be >= 1, got {steps_per_chunk}")
 
-    restart = _restart or {}
     t_start = float(restart.get("time", 0.0))
     if not float(t_end) > t_start:
         raise ValueError(f"t_end: must be greater than the start time {t_start:g}, got {t_end}")
@@ -937,6 +1034,7 @@ def run(
         output_times = restart.get("output_times")
     times = output_grid(t_start, t_end, output_every, output_times)
     compiled = _Compiled()
+    resorts = 0  # re-sorts of a slab decomposition on the devices
     wall0 = _time.perf_counter()
     n = particles.n
     bar = _Progress(progress, t_start, float(t_end), n, log or (lambda _msg: None))
@@ -962,9 +1060,9 @@ def run(
         if restart:
             # (shapes traced with the chunks' config, whose trace of the evaluation the
             # chunk then reuses)
-            carry = _on_devices(_restart_carry(integrator, particles, chunk_config,
-                                               restart["rates"], jnp.asarray(t_start, dtype),
-                                               restart["step"], restart["div_B"]), devices, n)
+            carry = _on_devices(_with_ids(_restart_carry(
+                integrator, particles, chunk_config, restart["rates"],
+                jnp.asarray(t_start, dtype), restart["step"], restart["div_B"]), ids), devices, n)
             index = int(restart["index"])
         else:
             t0_arr = jnp.asarray(0.0, dtype)
@@ -973,15 +1071,18 @@ def run(
             # shapes do not depend on the neighbour capacity, so every attempt starts from it
             # (traced with the chunks' config, so that the chunk reuses its trace of the
             # evaluation)
-            pending = _on_devices(_pending_carry(integrator, particles, chunk_config,
-                                                 t0_arr, jnp.asarray(0, jnp.int32)),
-                                  devices, n)
+            pending = _on_devices(_with_ids(_pending_carry(integrator, particles, chunk_config,
+                                                           t0_arr, jnp.asarray(0, jnp.int32)),
+                                            ids), devices, n)
             for attempt in range(10):
                 carry, _ = compiled("chunk", _chunk_fn, integrator, chunk_config,
                                     pending, np.asarray(0.0, dtype), steps_per_chunk)
                 _check_converged(carry, 0.0)
                 if not bool(carry.overflow):
                     break
+                if _halo_short(carry):
+                    raise RuntimeError("sharding: the halos sized for the initial state do "
+                                       "not reach its neighbours")
                 config, cap = _grown_config(config, carry, particles,
                                             capacity_multiplier * 1.5**attempt)
                 chunk_config = _unchecked(config)
@@ -994,7 +1095,7 @@ def run(
             if writer is not None or gather:
                 _write(writer, carry, config, series[-1])
             if callback is not None:
-                callback(0, carry.particles, 0.0)
+                callback(0, _in_input_order(carry).particles, 0.0)
 
         bar.update(float(carry.t), int(carry.step))
         # (time, largest search radius) at the last allocation: how fast h grows
@@ -1008,6 +1109,7 @@ def run(
             new_rows = []
             failures = 0
             chunks = 0
+            resorted = False
             while float(carry.t) < float(t1_arr):
                 start = carry
                 if ahead is not None and ahead[0] is start and ahead[1] == float(t1_arr):
@@ -1037,6 +1139,8 @@ def run(
                     carry = new
                     new_rows.append(_to_numpy_rows(rows, valid))
                     bar.update(t_now, int(carry.step))
+                if progressed:
+                    resorted = False
                 if bool(new.overflow):
                     # the chunk stopped before the step whose list overflowed: grow the
                     # buffers (one recompile) and go on from the last valid state
@@ -1046,6 +1150,17 @@ def run(
                             "neighbours: the list still overflows after 10 re-allocations "
                             "(is a periodic box shorter than twice the kernel support?)")
                     ahead = None  # (dispatched with the old buffers)
+                    if _halo_short(new):
+                        # the particles drifted: re-sorted on the devices; where that was
+                        # just done and did not help (no step since), halos sized afresh
+                        if progressed or not resorted:
+                            carry = _on_devices(_resort_jit(carry, chunk_config), devices, n)
+                            resorted = True
+                            resorts += 1
+                        else:
+                            carry, config = _redecomposed(carry, config, say)
+                            chunk_config = _unchecked(config)
+                        continue
                     config, cap = _grown_config(config, new, start.particles,
                                                 capacity_multiplier * 1.5**failures,
                                                 float(start.t), history=(*allocated, t_end))
@@ -1066,7 +1181,7 @@ def run(
             else:
                 bar.snapshot(index, float(carry.t), int(carry.step))
             if callback is not None:
-                callback(index, carry.particles, float(carry.t))
+                callback(index, _in_input_order(carry).particles, float(carry.t))
         if writer is not None:
             writer.wait()  # every snapshot on disk (and its line printed) before "done"
         bar.close()
@@ -1093,8 +1208,14 @@ def run(
     say(f"done: t = {float(carry.t):.6g}, {steps} steps in {wall:.2f} s (compile "
         f"{compiled.compile_time:.2f} s), {rate:.3g} particle-steps/s")
     run.last_stats = dict(wall_time=wall, compile_time=compiled.compile_time, steps=steps,
-                          particle_steps_per_second=rate, n_particles=n, config=config)
-    return carry.particles, _concat([s for s in series if s])
+                          particle_steps_per_second=rate, n_particles=n, config=config,
+                          resorts=resorts)
+    final = carry.particles
+    if carry.ids is not None:  # in input order, on the devices of the run
+        from .sharding import shard_particles
+
+        final = shard_particles(_in_input_order(carry).particles, config.decomposition.mesh)
+    return final, _concat([s for s in series if s])
 
 
 run.last_stats = {}

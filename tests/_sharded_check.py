@@ -2,11 +2,14 @@
 
     python tests/_sharded_check.py MODE OUTDIR [RESOLUTION T_END]
 
-MODE "devices": a run on one device and on every device, written to OUTDIR, and a restart
-of the sharded run on the devices; MODE "quick": two steps of `simulate` on one device and on
-every device. Both add the gradient of a loss through a short run, sharded and not, and
-print one JSON line of the comparisons. MODE "process": one process of a multi-process run
-(jax.distributed), writing OUTDIR/multi.h5 from process 0.
+MODE "devices": a run on one device and on every device (the slab decomposition with
+halos), written to OUTDIR, and a restart of the sharded run on the devices; MODE "quick":
+two steps of `simulate` on one device and on every device, with the particle arrays
+partitioned by XLA and in the slab decomposition (`jspmhd.sharding.decompose`), the
+decomposition's halo check, and the memory benchmark at a small size. Both add the gradient
+of a loss through a short run, sharded and not, and print one JSON line of the comparisons.
+MODE "process": one process of a multi-process run (jax.distributed), writing
+OUTDIR/multi.h5 from process 0.
 """
 
 import json
@@ -22,6 +25,7 @@ if mode == "process":
 
     sharding.initialize()
 
+import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -60,6 +64,57 @@ report["grad"] = [float(g1), float(gn)]
 report["loss"] = [float(l1), float(ln)]
 report["sharded"] = str(finaln.x.sharding)
 if mode == "quick":
+    # the slab decomposition with halos (what run(..., devices=N) uses), at 32^2 (slabs of
+    # 8 columns on 4 devices), against one device on the same (slab-ordered) particles
+    from jspmhd.equations import _derivatives
+
+    p32, c32 = jspmhd.problems.orszag_tang(resolution=32)
+    c32 = jspmhd.ensure_neighbours(p32, c32).replace(checks="off")
+    ps, cs, order = jspmhd.sharding.decompose(p32, c32, n_dev)
+    p1 = jax.tree.map(jnp.asarray, jspmhd.sharding.to_host(ps))
+    report["halo_rows"] = cs.decomposition.halo_rows
+    report["order_is_permutation"] = sorted(order.tolist()) == list(range(p32.n))
+
+    def loss32(eps, particles, cfg):
+        r = jspmhd.simulate(particles, cfg.replace(tensile_eps=eps), 0.004, n_steps=2)
+        return jnp.sum(r.particles.v ** 2) + jnp.sum(r.particles.Brho ** 2), r.particles
+
+    grad32 = eqx.filter_jit(jax.value_and_grad(loss32, has_aux=True))
+    (h1, fin1), k1 = grad32(jnp.asarray(0.5), p1, c32)
+    (hn, finn), kn = grad32(jnp.asarray(0.5), ps, cs)
+    report["halo_grad"] = [float(k1), float(kn)]
+    report["halo_loss"] = [float(h1), float(hn)]
+    report["halo_sharded"] = str(finn.x.sharding)
+    report["halo_fields"] = {f: relative(getattr(finn, f), getattr(fin1, f)) for f in FIELDS}
+    rhs = eqx.filter_jit(_derivatives)
+    d1, dn = rhs(p1, c32), rhs(ps, cs)
+    report["halo_rhs"] = {f: relative(getattr(dn, f), getattr(d1, f))
+                          for f in ("dvdt", "dBrhodt", "denergydt", "rho", "dt")}
+    report["halo_ok"] = [bool(dn.overflow), float(dn.neighbours.max_halo_shortfall)]
+    radius = c32.neighbours.radius_factor * float(np.max(np.asarray(p1.h)))
+    report["halo_host_shortfall"] = jspmhd.sharding._shortfall(
+        np.asarray(p1.x)[:, 0], n_dev, cs.decomposition.halo_rows, 1.0, True, radius)
+    # the local rows of every device: its halos and own rows in increasing global order
+    from jax.sharding import PartitionSpec as P
+
+    from jspmhd._halo import SlabRows
+
+    rows = SlabRows(axis_name="particles", devices=n_dev, n_own=p32.n // n_dev,
+                    halo=cs.decomposition.halo_rows)
+    ids = jnp.arange(p32.n)
+    local = jax.shard_map(lambda a: (rows.extend(a), rows.own(rows.extend(a))),
+                          mesh=cs.decomposition.mesh, in_specs=P("particles"),
+                          out_specs=P("particles"))(ids)
+    report["local_rows"] = np.asarray(local[0]).reshape(n_dev, -1).tolist()
+    report["own_rows"] = bool(np.array_equal(np.asarray(local[1]), np.asarray(ids)))
+    # a particle of the first device moved into the middle of the third one's slab: its
+    # neighbours there are on a device the first does not see, and the list overflows
+    x = np.asarray(p1.x).copy()
+    x[0, 0] = float(np.median(x[2 * (p32.n // n_dev):3 * (p32.n // n_dev), 0]))
+    moved = jspmhd.sharding.shard_particles(eqx.tree_at(lambda q: q.x, p1, jnp.asarray(x)),
+                                            cs.decomposition.mesh)
+    dm = rhs(moved, cs)
+    report["halo_moved"] = [bool(dm.overflow), float(dm.neighbours.max_halo_shortfall)]
     try:
         jspmhd.sharding.shard_particles(jax.tree.map(lambda a: a[1:], p), n_dev, n=p.n - 1)
     except ValueError as err:
@@ -73,7 +128,9 @@ if mode == "quick":
     spec = importlib.util.spec_from_file_location("bench_sharding", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    report["bench"] = bench.main(["--cases", "2d:8", "--devices", f"1,{n_dev}"])
+    report["bench"] = bench.main(["--cases", "2d:8", "--devices", f"1,{n_dev}",
+                                  "--layout", "xla"])
+    report["bench_halo"] = bench.main(["--cases", "2d:32", "--devices", f"1,{n_dev}"])
     print(json.dumps(report))
     sys.exit(0)
 

@@ -65,6 +65,34 @@ def test_four_devices_equal_one_device_and_gradients_agree(tmp_path):
     assert (one["devices"], four["devices"]) == (1, 4)
     assert four["own_state"] == one["own_state"] / 4
     assert four["argument"] < one["argument"] and one["gathered"] == 0 < four["gathered"]
+    # the slab decomposition with halos: the same fields, gradient and right-hand side as
+    # one device on the same particles, and a halo check that fires when a particle leaves
+    # the halos' reach
+    assert report["order_is_permutation"] and report["halo_rows"] > 0
+    assert "P('particles'" in report["halo_sharded"]
+    for field, err in {**report["halo_fields"], **report["halo_rhs"]}.items():
+        assert err <= 1e-12, (field, err)
+    k1, kn = report["halo_grad"]
+    assert k1 != 0 and abs(kn - k1) <= 1e-12 * abs(k1)
+    assert abs(report["halo_loss"][1] - report["halo_loss"][0]) <= 1e-12 * report["halo_loss"][0]
+    assert report["halo_ok"][0] is False and report["halo_ok"][1] < 0
+    assert report["halo_ok"][1] == pytest.approx(report["halo_host_shortfall"], rel=1e-12)
+    own, halo = 1024 // 4, report["halo_rows"]
+    for i, local in enumerate(report["local_rows"]):
+        # sorted: the pair sums add in the single-device order
+        assert local == sorted(local) and len(local) == own + 2 * halo
+        expect = {j % 1024 for j in range(i * own - halo, (i + 1) * own + halo)}
+        assert set(local) == expect, i
+    assert report["own_rows"]
+    assert report["halo_moved"][0] is True and report["halo_moved"][1] > 0
+    # what a device receives per evaluation: its two halos of H rows (at least their
+    # positions; at most every particle field and the six refreshed ones), not the other
+    # devices' states (as the XLA-partitioned layout above does)
+    one, four = report["bench_halo"]
+    halo = four["halo_rows"]
+    assert halo == report["halo_rows"] and one["gathered"] == 0
+    row_bytes = four["own_state"] / (1024 // 4)
+    assert 2 * halo * 2 * 8 <= four["gathered"] <= 2 * halo * (row_bytes + 6 * 8)
 
 
 @pytest.mark.slow
@@ -114,3 +142,72 @@ def test_two_processes_agree_with_one(tmp_path):
             assert float(np.max(np.abs(a[field] - b[field]))) <= 1e-12 * scale, field
     np.testing.assert_allclose(multi.diagnostics["total_energy"],
                                single.diagnostics["total_energy"], rtol=1e-12)
+
+
+def _brute_shortfall(x0, devices, halo, length, periodic, radius):
+    """The search radius minus the smallest axis-0 distance between a device's particles
+    and the particles it does not see, from the index sets themselves."""
+    n = x0.shape[0]
+    own = n // devices
+    worst = -np.inf
+    for i in range(devices):
+        mine = np.arange(i * own, (i + 1) * own)
+        seen = set(mine.tolist())
+        seen |= {((i * own - 1 - j) % n) for j in range(halo)}      # the last H before
+        seen |= {(((i + 1) * own + j) % n) for j in range(halo)}    # the first H after
+        unseen = np.array(sorted(set(range(n)) - seen), dtype=int)
+        if unseen.size == 0:
+            continue
+        d = np.abs(x0[mine][:, None] - x0[unseen][None, :])
+        if periodic:
+            d = np.minimum(d, length - d)
+        worst = max(worst, radius - float(d.min()))
+    return worst
+
+
+@pytest.mark.parametrize("devices,periodic", [(2, True), (3, True), (4, False), (5, True)])
+def test_halo_shortfall_is_the_distance_to_the_unseen_particles(devices, periodic):
+    """`jspmhd.sharding._shortfall` (the halo check's intervals, as the devices compute it)
+    is never below the brute-force shortfall (radius minus the distance between each
+    device's particles and those outside its halos) and equals it where the intervals are
+    apart, for slab-ordered particles that have drifted, on periodic and open axes; and
+    `halo_rows_for` returns the fewest rows (to a multiple of 8) that reach the margin."""
+    rng = np.random.default_rng(devices)
+    n = 240 * devices
+    x = rng.random((n, 2))
+    box = jspmhd.Box([0.0, 0.0], [1.0, 1.0], periodic=(periodic, True))
+    order = jspmhd.sharding.spatial_order(x, box, 0.05)
+    assert sorted(order.tolist()) == list(range(n))
+    xs = x[order]
+    cells = np.floor(xs[:, 0] / 0.0125).astype(int)  # a quarter of the width along axis 0
+    assert np.all(np.diff(cells) >= 0)
+    xs[:, 0] += 0.01 * rng.standard_normal(n)   # drifted since the sort
+    if periodic:
+        xs[:, 0] %= 1.0
+    checked = set()
+    for halo in (8, 30, 64, 120):
+        for radius in (0.02, 0.05):
+            fast = jspmhd.sharding._shortfall(xs[:, 0], devices, halo, 1.0, periodic, radius)
+            slow = _brute_shortfall(xs[:, 0], devices, halo, 1.0, periodic, radius)
+            # never below the truth; equal to it where the intervals are apart
+            assert fast >= slow - 1e-12, (halo, radius)
+            if fast < radius:
+                assert fast == pytest.approx(slow, abs=1e-12), (halo, radius)
+                checked.add(halo)
+    assert len(checked) >= 2
+    h = np.full(n, 0.01)
+    rows = jspmhd.sharding.halo_rows_for(xs, h, box, devices, 2.0, margin=1.5)
+    reach = 1.5 * 2.0 * 0.01
+    assert jspmhd.sharding._shortfall(xs[:, 0], devices, rows, 1.0, periodic, reach) <= 0
+    assert rows % 8 == 0 and jspmhd.sharding._shortfall(
+        xs[:, 0], devices, rows - 8, 1.0, periodic, reach) > 0
+
+
+def test_slabs_thinner_than_the_halo_are_refused():
+    p, c = jspmhd.problems.orszag_tang(resolution=16)
+    c = jspmhd.ensure_neighbours(p, c)
+    with pytest.raises(ValueError, match=r"devices: 8 slabs of 32 particles are too thin"):
+        jspmhd.sharding.halo_rows_for(p.x, p.h, c.box, 8, c.neighbours.radius_factor)
+    one, same, order = jspmhd.sharding.decompose(p, c, 1)  # one device: sorted, as it was
+    assert same.decomposition is None
+    np.testing.assert_array_equal(np.asarray(one.x), np.asarray(p.x)[order])
