@@ -16,7 +16,9 @@ evaluation equals the single-device one bit for bit up to the cross-device reduc
 from __future__ import annotations
 
 import dataclasses
+import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -62,6 +64,12 @@ class LocalRows:
         every particle is seen."""
         return jnp.zeros((), x_own.dtype)
 
+    def local_grid(self, capacity, positions: Array, box):
+        """The cell grid this device's neighbour search runs on (`SlabRows.local_grid`):
+        here the whole box's. Returns (capacity, positions, box, excess): excess, a scalar
+        length, > 0 where rows lie outside that grid (-inf here: the grid is the box's)."""
+        return capacity, positions, box, jnp.full((), -jnp.inf, positions.dtype)
+
 
 LOCAL = LocalRows()
 
@@ -71,13 +79,15 @@ class SlabRows(LocalRows):
     """The rows of one device of a slab decomposition (see the module doc).
 
     Attributes: axis_name: the mesh axis; devices: its size D (>= 2); n_own: the particles
-    per device; halo: the halo rows on each side (1 <= halo <= n_own / 2).
+    per device; halo: the halo rows on each side (1 <= halo <= n_own / 2); window: the
+    fraction of axis 0 that each device's cell grid spans (`local_grid`; >= 1: the box).
     """
 
     axis_name: str = "particles"
     devices: int = 2
     n_own: int = 1
     halo: int = 1
+    window: float = 1.0
 
     sharded = True
 
@@ -133,6 +143,49 @@ class SlabRows(LocalRows):
         i = jax.lax.axis_index(self.axis_name)
         gap = unseen_gap(every, i, self.devices, length, periodic, jnp)
         return jax.lax.pmax(radius - gap, self.axis_name)
+
+    def local_grid(self, capacity, positions: Array, box):
+        """The neighbour search of this device's rows on a grid over its stretch of axis 0
+        only, so that the per-cell tables of the search (cells x candidate slots) scale
+        with the rows a device holds, not with the box.
+
+        On axis 0 the grid has ``ceil(window n0) + 1`` of the box's n0 cells, each as wide
+        as the box's, from the lowest of the rows; the axis is open there. On a periodic
+        axis 0 the coordinates are first taken within half a box of the device's middle
+        own particle, as ``x + k L`` (k in {-1, 0, 1}), the arithmetic of the whole box's
+        periodic images, so that every pair is tested on the same separation. Rows beyond
+        the grid's end are binned into its last cells (the list stays exact; those cells
+        only grow): ``excess`` > 0 says so, and the caller reports it as a halo shortfall
+        (the particles are to be re-sorted). Where the window would not save a cell, the
+        box has fewer than 3 cells along axis 0 or the capacity has two grids, the box's
+        grid is kept.
+
+        Args: capacity (`jspmhd.neighbours.NeighbourCapacity`); positions (R, ndim) the
+            local rows; box (`jspmhd.Box`).
+
+        Returns: (capacity, positions, box, excess) for `jspmhd.neighbours.build`.
+        """
+        from .neighbours import _image_count, _wrap
+
+        nc = tuple(capacity.cells_per_axis)
+        cells = min(nc[0], math.ceil(self.window * nc[0]) + 1)
+        if capacity.two_grids or nc[0] < 3 or cells >= nc[0]:
+            return LocalRows.local_grid(self, capacity, positions, box)
+        x = jax.lax.stop_gradient(positions)
+        length = box.size[0]
+        u = x[:, 0]
+        if box.periodic[0]:
+            u = _wrap(x, box)[:, 0]
+            ref = u[self.own_start() + self.n_own // 2]
+            u = u + _image_count(ref - u, length) * length
+        width = length / nc[0]
+        lower = jnp.min(u)
+        upper = lower + cells * width
+        grid_box = type(box)(box.lower, box.upper, (False,) + tuple(box.periodic[1:]))
+        grid_box = eqx.tree_at(lambda b: (b.lower, b.upper), grid_box,
+                               (box.lower.at[0].set(lower), box.upper.at[0].set(upper)))
+        return (capacity.replace(cells_per_axis=(cells,) + nc[1:]), x.at[:, 0].set(u),
+                grid_box, jnp.max(u) - upper)
 
 
 def spans(u, halo: int, length, periodic: bool, xp=np):

@@ -144,8 +144,13 @@ def _solved_state(particles: Particles, config: Config, rows=LOCAL) -> dict:
     the per-particle quantities the pair passes use (a dict of (N,) / (N, 3) arrays, plus
     ``nlist`` and ``density``). ``rows``: the rows this device owns (`jspmhd._halo`); the
     halo rows of h, rho and Omega are then their owners' (the check is the caller's)."""
-    cap = config.neighbours
-    nlist = _nb.build(cap, particles.x, particles.h, config.box)
+    # (on a device of a slab decomposition: a grid over its own stretch of axis 0)
+    cap, x_grid, grid_box, excess = rows.local_grid(config.neighbours, particles.x,
+                                                     config.box)
+    nlist = _nb.build(cap, x_grid, particles.h, grid_box)
+    if rows.sharded:  # rows beyond that grid: reported as a halo shortfall (re-sort)
+        nlist = eqx.tree_at(lambda n: n.max_halo_shortfall, nlist,
+                            excess.astype(nlist.max_halo_shortfall.dtype))
     dens = density_on_rows(particles.x, particles.m, nlist, particles.h, config, own=rows)
     nlist = _flag_outgrown_list(particles, nlist, dens, rows)
     if rows.sharded:  # the halo rows' h, rho, Omega from their owners (full neighbourhoods)
@@ -416,7 +421,7 @@ def _sharded_derivatives(particles: Particles, config: Config, acceleration,
             f"{decomposition.halo_rows} rows; the count must split evenly and the halos be "
             f"1 to {n_own // 2} rows (use jspmhd.sharding.decompose)")
     rows = SlabRows(axis_name=axis, devices=devices, n_own=n_own,
-                    halo=decomposition.halo_rows)
+                    halo=decomposition.halo_rows, window=decomposition.window)
     has_acceleration = acceleration is not None
 
     def body(p_own, cfg, acc_own):
@@ -425,7 +430,8 @@ def _sharded_derivatives(particles: Particles, config: Config, acceleration,
         d = _evaluate(local, cfg, acc, rows)
         nlist = d.neighbours
         radius = cfg.neighbours.radius_factor * rows.all_max(jnp.max(p_own.h))
-        short = rows.shortfall(p_own.x, radius, cfg.box)
+        short = jnp.maximum(rows.shortfall(p_own.x, radius, cfg.box),
+                            rows.all_max(nlist.max_halo_shortfall))
         stats = {f.name: getattr(nlist, f.name) for f in dataclasses.fields(nlist)
                  if f.name not in _LIST_ROWS + ("capacity",)}
         stats["overflow"] = (stats["overflow"] | (short > 0)).astype(jnp.int32)

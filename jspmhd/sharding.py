@@ -1,15 +1,18 @@
 """Runs over several devices and hosts: the particle axis sharded over a 1D device mesh.
 
-Every per-particle array of a state (leading axis N: positions, velocities, B/rho, ...) is
-split into equal contiguous blocks over the devices of a `jax.sharding.Mesh` with one axis,
-``"particles"``; everything else (scalars, the config's float leaves) is replicated. The step
-is the single-device code unchanged: XLA's SPMD partitioner partitions each compiled program
-along that axis, so that each device solves h and sums the pair terms of its own particles,
-and the per-particle fields of the other devices' particles that its neighbour rows need
-reach it by the collectives XLA inserts (all-gathers of those fields: the halo is the whole
-state). A sharded run therefore equals the single-device run to round-off: the per-particle
-arithmetic is the same, only global sums (energies, momenta) add in another order, and the
-time step, a minimum, is exact.
+`decompose` sorts the particles into slabs along axis 0 (`spatial_order`) and splits every
+per-particle array (leading axis N) into equal contiguous blocks over the devices of a
+`jax.sharding.Mesh` with one axis, ``"particles"``; everything else (scalars, the config's
+float leaves) is replicated. The config then carries a `SlabDecomposition`, and the
+right-hand side (`jspmhd.equations`) runs in ``jax.shard_map``: each device evaluates its
+own particles with halos of H rows received by ``ppermute`` from the two devices beside it
+(`jspmhd._halo.SlabRows`), searching its neighbours on a cell grid over its stretch of
+axis 0 only. The per-particle arithmetic is the single-device code's, so a decomposed run
+equals the single-device run to round-off (the time step and the list statistics are
+reduced over the devices); each evaluation reports where a particle has drifted out of the
+halos' reach, and `jspmhd.run` then re-sorts. Particles sharded with `shard_particles` and
+no decomposition also run: XLA's SPMD partitioner then partitions each program and
+all-gathers the fields that the neighbour gathers need (the halo is the whole state).
 
 Several hosts: call `initialize` (``jax.distributed.initialize``; the coordinator address,
 process count and id come from its arguments, the ``JAX_COORDINATOR_ADDRESS`` /
@@ -33,7 +36,7 @@ from ._halo import spans, unseen_gap
 
 __all__ = ["PARTICLE_AXIS", "SlabDecomposition", "decompose", "halo_rows_for",
            "initialize", "is_main_process", "particle_mesh", "shard_particles",
-           "spatial_order", "to_host"]
+           "spatial_order", "to_host", "window_for"]
 
 PARTICLE_AXIS = "particles"
 
@@ -179,11 +182,14 @@ class SlabDecomposition:
             the last H particles of the one before it and the first H of the one after it
             (in the order of `spatial_order`).
         sort_cells: the cells of `spatial_key` that the particles are sorted on.
+        window: the fraction of axis 0 that each device's neighbour grid spans (its own
+            particles and halos, with room to drift; `window_for`); 1: the whole box.
     """
 
     mesh: Mesh
     halo_rows: int
     sort_cells: tuple[int, ...]
+    window: float = 1.0
 
     @property
     def axis_name(self) -> str:
@@ -274,7 +280,34 @@ def halo_rows_for(positions, smoothing_length, box, devices: int, radius_factor:
     return min(-(-hi // 8) * 8, top)
 
 
-def decompose(particles, config, devices, halo_rows: int | None = None, ids=None):
+def window_for(positions, box, devices: int, halo: int, radius: float) -> float:
+    """The fraction of axis 0 that each device's neighbour grid spans
+    (`jspmhd._halo.SlabRows.local_grid`): the widest stretch of axis 0 that a device's rows
+    (its own and its halos) cover, plus a search radius at either end for drift, over the
+    box's length (at most 1).
+
+    Args: positions (N, ndim) in slab order; box; devices D; halo: the halo rows H; radius:
+        the search radius. Returns: a float in (0, 1].
+    """
+    x0 = np.asarray(positions, np.float64)[:, 0]
+    n = x0.shape[0]
+    n_own = n // devices
+    length, periodic = float(np.asarray(box.size)[0]), bool(box.periodic[0])
+    widest = 0.0
+    for d in range(devices):
+        rows = np.arange(d * n_own - halo, (d + 1) * n_own + halo)
+        if not periodic:
+            rows = rows[(rows >= 0) & (rows < n)]
+        u = x0[rows % n]
+        if periodic:  # within half a box of the middle own particle, as on the device
+            ref = x0[d * n_own + n_own // 2]
+            u = u - length * np.round((u - ref) / length)
+        widest = max(widest, float(np.max(u) - np.min(u)))
+    return min(1.0, (widest + 2.0 * radius) / length)
+
+
+def decompose(particles, config, devices, halo_rows: int | None = None, ids=None,
+              window: float | None = None):
     """Particles and config of a slab decomposition over ``devices``: the particles sorted
     (`spatial_order`) and sharded (`shard_particles`), the config with its
     ``decomposition`` (`SlabDecomposition`, halos from `halo_rows_for`).
@@ -284,6 +317,8 @@ def decompose(particles, config, devices, halo_rows: int | None = None, ids=None
             (a re-sort then needs no new compile), else grown to 1.25 times those.
         ids: (N,) the particles' ids, which order the particles of one cell (default: the
             index).
+        window: the grids' span so far (`SlabDecomposition.window`): kept where it is at
+            least what is needed now, else grown to 1.25 times that.
 
     Returns: (particles, config, order): ``order`` (N,) the permutation applied
         (``particles_sorted = particles[order]``). A `jspmhd.simulate` on them reports
@@ -314,6 +349,9 @@ def decompose(particles, config, devices, halo_rows: int | None = None, ids=None
     if halo_rows is not None:  # never fewer (no recompile), and room to grow
         halo = (halo_rows if halo_rows >= halo
                 else min(-(-int(_HALO_GROWTH * halo) // 8) * 8, n // count // 2))
-    config = config.replace(decomposition=SlabDecomposition(mesh, halo,
-                                                            sort_cells(config.box, radius)))
+    span = window_for(sorted_.x, config.box, count, halo, radius)
+    if window is not None:  # as the halos: never less, and room to grow
+        span = window if window >= span else min(1.0, _HALO_GROWTH * span)
+    config = config.replace(decomposition=SlabDecomposition(
+        mesh, halo, sort_cells(config.box, radius), span))
     return shard_particles(sorted_, mesh), config, order

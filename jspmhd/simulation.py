@@ -714,11 +714,12 @@ def _redecomposed(carry: _Carry, config: Config, say) -> tuple[_Carry, Config]:
     (`jspmhd.sharding.decompose`), where a re-sort on the devices was not enough."""
     from .sharding import decompose, shard_particles
 
-    mesh, halo = config.decomposition.mesh, config.decomposition.halo_rows
+    dec = config.decomposition
+    mesh, halo = dec.mesh, dec.halo_rows
     carry = _in_input_order(carry)
     n = carry.particles.n
     particles, config, perm = decompose(carry.particles, config.replace(decomposition=None),
-                                        mesh, halo_rows=halo)
+                                        mesh, halo_rows=halo, window=dec.window)
     particles, rates, div_B, _ = _permuted(_per_particle(carry), perm, n)
     carry = dataclasses.replace(carry, particles=particles, rates=rates, div_B=div_B,
                                 ids=np.asarray(perm, np.int32))
@@ -726,6 +727,10 @@ def _redecomposed(carry: _Carry, config: Config, say) -> tuple[_Carry, Config]:
     if config.decomposition.halo_rows != halo:
         say(f"sharding: halos grown to {config.decomposition.halo_rows} rows (from {halo}) "
             f"at t = {float(carry.t):.6g}")
+    if config.decomposition.window != dec.window:
+        say(f"sharding: the devices' neighbour grids widened to "
+            f"{config.decomposition.window:.3g} of axis 0 (from {dec.window:.3g}) at t = "
+            f"{float(carry.t):.6g}")
     return carry, config
 
 

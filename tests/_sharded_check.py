@@ -69,7 +69,10 @@ if mode == "quick":
     from jspmhd.equations import _derivatives
 
     p32, c32 = jspmhd.problems.orszag_tang(resolution=32)
-    c32 = jspmhd.ensure_neighbours(p32, c32).replace(checks="off")
+    # (cells as narrow as the search allows, not the problem's headroom: each device's
+    # grid then spans part of axis 0, see below)
+    c32 = c32.replace(checks="off", neighbours=jspmhd.neighbours.size(
+        p32.x, p32.h, c32.box, support=c32.kernel.support))
     ps, cs, order = jspmhd.sharding.decompose(p32, c32, n_dev)
     p1 = jax.tree.map(jnp.asarray, jspmhd.sharding.to_host(ps))
     report["halo_rows"] = cs.decomposition.halo_rows
@@ -115,6 +118,18 @@ if mode == "quick":
                                             cs.decomposition.mesh)
     dm = rhs(moved, cs)
     report["halo_moved"] = [bool(dm.overflow), float(dm.neighbours.max_halo_shortfall)]
+    # each device searches a grid over its own stretch of axis 0 (SlabRows.local_grid):
+    # that grid's cells, and a grid too narrow for the rows, which is reported as a halo
+    # shortfall (the particles to be re-sorted)
+    import dataclasses
+    import math
+
+    dec = cs.decomposition
+    n_cells = c32.neighbours.cells_per_axis[0]
+    report["window"] = [dec.window, math.ceil(dec.window * n_cells) + 1, n_cells]
+    narrow = cs.replace(decomposition=dataclasses.replace(dec, window=dec.window / 3))
+    dw = rhs(ps, narrow)
+    report["window_narrow"] = [bool(dw.overflow), float(dw.neighbours.max_halo_shortfall)]
     try:
         jspmhd.sharding.shard_particles(jax.tree.map(lambda a: a[1:], p), n_dev, n=p.n - 1)
     except ValueError as err:

@@ -85,6 +85,11 @@ def test_four_devices_equal_one_device_and_gradients_agree(tmp_path):
         assert set(local) == expect, i
     assert report["own_rows"]
     assert report["halo_moved"][0] is True and report["halo_moved"][1] > 0
+    # the devices' neighbour grids span part of axis 0 only (the equal right-hand sides
+    # above were computed on them); rows beyond a grid are reported as a shortfall
+    window, cells, n_cells = report["window"]
+    assert 0 < window < 1 and cells < n_cells
+    assert report["window_narrow"][0] is True and report["window_narrow"][1] > 0
     # what a device receives per evaluation: its two halos of H rows (at least their
     # positions; at most every particle field and the six refreshed ones), not the other
     # devices' states (as the XLA-partitioned layout above does)
@@ -211,3 +216,20 @@ def test_slabs_thinner_than_the_halo_are_refused():
     one, same, order = jspmhd.sharding.decompose(p, c, 1)  # one device: sorted, as it was
     assert same.decomposition is None
     np.testing.assert_array_equal(np.asarray(one.x), np.asarray(p.x)[order])
+
+
+@pytest.mark.parametrize("periodic", [True, False])
+def test_window_spans_each_devices_rows_and_room_to_drift(periodic):
+    """`jspmhd.sharding.window_for`: on a lattice of 40 columns over 4 devices with halos of
+    2 columns, the widest device's rows span 10 + 4 columns (on a periodic axis the first
+    device's halo from the last is taken as x - L, not across the box), plus a search
+    radius at either end."""
+    n_col, rows_per_col, dx, radius = 40, 5, 1.0 / 40, 0.03
+    x0 = (np.repeat(np.arange(n_col), rows_per_col) + 0.5) * dx
+    x = np.stack([x0, np.tile((np.arange(rows_per_col) + 0.5) / rows_per_col, n_col)], -1)
+    box = jspmhd.Box([0.0, 0.0], [1.0, 1.0], periodic=(periodic, True))
+    window = jspmhd.sharding.window_for(x, box, 4, 2 * rows_per_col, radius)
+    widest = (10 + 4 - 1) * dx   # the middle devices' rows (and the first's, if periodic)
+    assert window == pytest.approx(widest + 2 * radius, rel=1e-12)
+    # a wide halo: the whole box (at most 1)
+    assert jspmhd.sharding.window_for(x, box, 4, 20 * rows_per_col, radius) == 1.0
