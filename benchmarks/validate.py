@@ -192,7 +192,9 @@ def orszag_tang_section(quick, tensile_energy):
     final, diag = _run(p, c, 0.5)
     wall = time.perf_counter() - start
     dE = energy_error(diag)
-    label = f"({n}^2, {'paper scheme' if SCHEME else 'Borve'}, {c.tensile_energy})"
+    scheme = (f"Borve, its work in {'u' if c.borve_energy == 'conservative' else 'e'}"
+              if c.borve_correction else f"no Borve, R eps {float(c.tensile_eps):g}")
+    label = f"({n}^2, {scheme}, tensile energy {c.tensile_energy})"
     row("orszag-tang", f"total-energy error {label}", f"{dE:.2e}", "<= 1e-3", dE <= 1e-3)
     rho = np.asarray(final.rho)
     row("orszag-tang", "rho min", f"{rho.min():.4f}", "grid 0.0845")

@@ -31,6 +31,7 @@ __all__ = ["Config"]
 
 ENERGY_VARIABLES = ("total", "thermal")
 TENSILE_ENERGY = ("paper", "conservative")
+BORVE_ENERGY = ("kinetic", "conservative")
 RESISTIVITY_SIGNALS = ("fast", "shear", "velocity")
 CHECKS = ("raise", "off")
 CLEANING = ("none", "hyperbolic")
@@ -72,8 +73,12 @@ class Config(eqx.Module):
             force, from the acceleration (Borve, Omang & Trulsen 2001; Phantom does it). The
             anisotropic force (13) contains that term; removing it cures the tensile
             instability at every beta (the grid-scale mode of beta < 1 regions) at the price
-            of exact momentum conservation (the error is proportional to div B). Its work is
-            kept in e (u unchanged), like eq. (16) for R. Static, False (the paper).
+            of exact momentum conservation (the error is proportional to div B). Static,
+            False (the paper).
+        borve_energy: where the work of the Borve term goes: ``"kinetic"`` (into e with the
+            kinetic energy, u unchanged, like eq. (16) for R: the total energy changes by
+            that work) or ``"conservative"`` (e unchanged: the total energy is conserved
+            exactly and the work is taken from, or given to, the thermal energy). Static.
         resistivity_signal: signal speed of the artificial resistivity: ``"fast"`` (the
             viscosity's v_sig, Price & Monaghan 2004a, the paper) or ``"shear"``
             (|v_ab x r_hat|, Price et al. 2018 as in Phantom: vanishes in uniform flows and
@@ -126,6 +131,7 @@ class Config(eqx.Module):
     tensile_n: Array = eqx.field(default=5.0, converter=_float)
     tensile_energy: str = eqx.field(static=True, default="paper")
     borve_correction: bool = eqx.field(static=True, default=False)
+    borve_energy: str = eqx.field(static=True, default="kinetic")
     resistivity_signal: str = eqx.field(static=True, default="fast")
     drift_fixed: bool = eqx.field(static=True, default=False)
     checks: str = eqx.field(static=True, default="raise")
@@ -186,6 +192,9 @@ class Config(eqx.Module):
             raise ValueError(
                 f"tensile_energy: got {self.tensile_energy!r}; allowed: {TENSILE_ENERGY}"
             )
+        if self.borve_energy not in BORVE_ENERGY:
+            raise ValueError(
+                f"borve_energy: got {self.borve_energy!r}; allowed: {BORVE_ENERGY}")
         if self.resistivity_signal not in RESISTIVITY_SIGNALS:
             raise ValueError(f"resistivity_signal: got {self.resistivity_signal!r}; allowed: "
                              f"{RESISTIVITY_SIGNALS}")

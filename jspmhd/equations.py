@@ -283,7 +283,10 @@ def _force_pass(particles: Particles, config: Config, st: dict, alphas) -> dict:
             dvdt_divB = a["B"].T * divergence_B_symmetric(m_b, B_a, B_b, gradW_a, gradW_b,
                                                           coef_a, coef_b)[None]
             dvdt = dvdt - dvdt_divB
-            dedt = dedt - dot(a["v"].T, dvdt_divB)  # its work goes into e, u unchanged
+            if config.borve_energy == "kinetic":  # its work goes into e, u unchanged
+                dedt = dedt - dot(a["v"].T, dvdt_divB)
+            else:  # e unchanged (E conserved): the work comes out of u
+                dudt = dudt + dot(a["v"].T, dvdt_divB)
         if config.cleaning != "none":  # -grad psi / rho, symmetric form (jspmhd.cleaning)
             dBrhodt_psi = cleaning_induction(m_b, a["psi"], gather(psi, nb), gradW_a, gradW_b,
                                              coef_a, coef_b)

@@ -60,6 +60,38 @@ def test_conservative_tensile_variant_conserves_energy(state):
     assert _momentum_residual(p, d) < TOL
 
 
+def test_borve_work_goes_where_borve_energy_says(state):
+    """The Borve term's work, sum m v . (dv/dt)_Borve: with ``borve_energy="kinetic"`` it is
+    the total energy's rate (u as without the term); with ``"conservative"`` the total energy
+    is conserved to round-off and u pays the work particle by particle; the force is the
+    same, and de/dt is the sum of its parts in both."""
+    p, cfg = state
+    cfg = cfg.replace(tensile_eps=0.0, borve_correction=True)
+    off = jspmhd.derivatives(p, cfg.replace(borve_correction=False))
+    kinetic = jspmhd.derivatives(p, cfg)
+    conservative = jspmhd.derivatives(p, cfg.replace(borve_energy="conservative"))
+    work = p.m * jnp.sum(p.v * (kinetic.dvdt - off.dvdt), -1)
+    scale = float(jnp.sum(jnp.abs(energy_terms(p, off))))
+    assert abs(float(jnp.sum(work))) / scale > 1e-4  # the term is active and does work
+    assert abs(float(jnp.sum(energy_terms(p, kinetic)) - jnp.sum(work))) / scale < TOL
+    atol = TOL * float(jnp.max(jnp.abs(off.dudt)))
+    np.testing.assert_allclose(kinetic.dudt, off.dudt, rtol=TOL, atol=atol)
+    np.testing.assert_allclose(conservative.dvdt, kinetic.dvdt, rtol=TOL,
+                               atol=TOL * float(jnp.max(jnp.abs(kinetic.dvdt))))
+    assert energy_residual(p, conservative) < TOL
+    np.testing.assert_allclose(p.m * (off.dudt - conservative.dudt), work, rtol=1e-9,
+                               atol=TOL * float(jnp.max(jnp.abs(work))))
+    for d in (kinetic, conservative):
+        parts = energy_terms(p, d)
+        assert float(jnp.max(jnp.abs(p.m * d.denergydt - parts))
+                     / jnp.max(jnp.abs(parts))) < TOL
+
+
+def test_borve_energy_is_checked():
+    with pytest.raises(ValueError, match=r"borve_energy: got 'heat'; allowed: \('kinetic'"):
+        jspmhd.Config(box=jspmhd.Box([0.0], [1.0]), borve_energy="heat")
+
+
 def test_thermal_energy_variable():
     p, cfg = random_state(2, seed=21, energy_variable="thermal")
     d = jspmhd.derivatives(p, cfg.replace(tensile_eps=0.0))

@@ -16,6 +16,13 @@ __all__ = ["orszag_tang"]
 # step program instead of two (the list re-allocated at step 44 and regridded 41^2 -> 25^2
 # cells): 4 s less of a 33 s first run, no slower per step (measured side by side)
 HEADROOM = Headroom(h_growth=2.2, occupancy=2.2)
+# the Borve term's work comes out of u, so that the total energy is conserved exactly. With
+# its work in e (u unchanged), as elsewhere, the energy error at 128^2, t = 0.5 is 1.88e-3
+# (ndspmhd 9e-4); measured at 128^2 (`benchmarks/validate.py --only orszag-tang`):
+# rho max 0.4630 / 0.4581 (grid 0.4956), rho min 0.0955 / 0.0950 (grid 0.0845), mean
+# h|div B|/|B| 0.0276 / 0.0292, closest pair 0.159 / 0.187 h. (In the blast wave it moves
+# the peak along B from +0.7% to +3.2%, and it changes no Brio-Wu digit: kept there.)
+DEFAULT_CHANGES = {"borve_energy": "conservative"}
 
 
 @register_problem(
@@ -32,7 +39,9 @@ def orszag_tang(resolution: int = 128, *, config: Config | None = None,
 
     Args:
         resolution: particles per side (128).
-        config: base `Config` (default: `MHD_DEFAULTS` on the seed defaults, gamma = 5/3).
+        config: base `Config` (default: `MHD_DEFAULTS` on the seed defaults, gamma = 5/3,
+            and ``DEFAULT_CHANGES``: the Borve term's work taken from u, total energy
+            conserved exactly).
         headroom: the neighbour list's room for the flow (`jspmhd.Headroom`; None:
             ``HEADROOM``, sized for this flow).
         **config_changes: passed to ``Config.replace``.
@@ -40,6 +49,8 @@ def orszag_tang(resolution: int = 128, *, config: Config | None = None,
     Returns: (particles, config).
     """
     box = Box([0.0, 0.0], [1.0, 1.0], periodic=True)
+    if config is None:
+        config_changes = {**DEFAULT_CHANGES, **config_changes}
     config = default_config(box, config, gamma=5.0 / 3.0, **config_changes)
     x = lattice(box, resolution)
     rho0, p0 = 25.0 / (36.0 * np.pi), 5.0 / (12.0 * np.pi)
