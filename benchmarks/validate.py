@@ -40,6 +40,7 @@ import time
 import numpy as np
 
 import jspmhd
+from jspmhd.cli import _parse_value
 from jspmhd.exact import mhd_riemann
 from jspmhd.problems import (
     blast_wave,
@@ -194,7 +195,7 @@ def orszag_tang_section(quick, tensile_energy):
     dE = energy_error(diag)
     scheme = (f"Borve, its work in {'u' if c.borve_energy == 'conservative' else 'e'}"
               if c.borve_correction else f"no Borve, R eps {float(c.tensile_eps):g}")
-    label = f"({n}^2, {scheme}, tensile energy {c.tensile_energy})"
+    label = f"({n}^2, {scheme}, cleaning {c.cleaning})"
     row("orszag-tang", f"total-energy error {label}", f"{dE:.2e}", "<= 1e-3", dE <= 1e-3)
     rho = np.asarray(final.rho)
     row("orszag-tang", "rho min", f"{rho.min():.4f}", "grid 0.0845")
@@ -257,10 +258,7 @@ def main(argv=None):
         key, sep, value = item.partition("=")
         if not sep or not key:
             ap.error(f"--set: expected key=value, got {item!r}")
-        try:
-            SCHEME[key] = float(value)
-        except ValueError:
-            SCHEME[key] = value
+        SCHEME[key] = _parse_value(value)  # as the CLI's --set: numbers, true/false, text
     only = [s.strip() for s in args.only.split(",") if s.strip()]
     unknown = set(only) - set(SECTIONS)
     if unknown:

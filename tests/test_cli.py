@@ -97,7 +97,8 @@ def test_run_info_plot_restart(capsys, tmp_path):
     assert main(["info", str(out)]) == 0
     info = capsys.readouterr().out
     assert "orszag-tang" in info and "snapshots:   3" in info
-    assert "kinetic" in info and "magnetic" in info and "cleaning (" not in info  # (off)
+    assert "kinetic" in info and "magnetic" in info
+    assert "cleaning (hyperbolic): energy" in info  # on in orszag-tang's defaults
 
     png2 = tmp_path / "p.png"
     assert main(["plot", str(out), "--snapshot", "1", "--field", "P", "--out",

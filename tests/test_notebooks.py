@@ -33,8 +33,9 @@ def test_orszag_tang_notebook():
     # no Borve term, R off: sum m de/dt = 0 pair by pair, and the evolved variable is e, so
     # the total is conserved to round-off through the whole run
     assert result["energy_error_conservative"] < 1e-12
-    # the Borve term's work is O(div B): 3.1e-3 at 32^2, 1.1e-3 at 64^2, 1.8e-3 at 128^2
-    assert result["energy_error"] < 1e-2
+    # the default: the Borve term's work taken from u, so the error is the cleaning's
+    # parabolic loss: 1.6e-3 at 32^2, 1.1e-3 at 64^2, 8.9e-4 at 128^2
+    assert result["energy_error"] < 4e-3
     assert 0.03 < result["rho_min"] < 0.2
     assert 0.25 < result["rho_max"] < 0.7  # 32^2: 0.34 (128^2 grid solution: 0.4956)
 

@@ -16,13 +16,18 @@ __all__ = ["orszag_tang"]
 # step program instead of two (the list re-allocated at step 44 and regridded 41^2 -> 25^2
 # cells): 4 s less of a 33 s first run, no slower per step (measured side by side)
 HEADROOM = Headroom(h_growth=2.2, occupancy=2.2)
-# the Borve term's work comes out of u, so that the total energy is conserved exactly. With
-# its work in e (u unchanged), as elsewhere, the energy error at 128^2, t = 0.5 is 1.88e-3
-# (ndspmhd 9e-4); measured at 128^2 (`benchmarks/validate.py --only orszag-tang`):
-# rho max 0.4630 / 0.4581 (grid 0.4956), rho min 0.0955 / 0.0950 (grid 0.0845), mean
-# h|div B|/|B| 0.0276 / 0.0292, closest pair 0.159 / 0.187 h. (In the blast wave it moves
-# the peak along B from +0.7% to +3.2%, and it changes no Brio-Wu digit: kept there.)
-DEFAULT_CHANGES = {"borve_energy": "conservative"}
+# the defaults, measured at 128^2, t = 0.5 (`benchmarks/validate.py --only cleaning`;
+# grid: rho 0.0845 - 0.4956), against the Borve term's work kept in e and no cleaning:
+# - the Borve term's work taken from u (total energy conserved to round-off; 6e-16 instead
+#   of 1.88e-3, ndspmhd 9e-4);
+# - hyperbolic/parabolic cleaning (its parabolic loss is the only energy error: 8.9e-4):
+#   mean h|div B|/|B| 0.0117 instead of 0.0292, rho 0.0933 - 0.4628 instead of
+#   0.0950 - 0.4581, closest pair 0.181 h instead of 0.187 h, the same steps (520 / 521) and
+#   time per step. Without cleaning: 0.0276, 0.0955 - 0.4630, 0.159 h; with cleaning and its
+#   loss put into u (cleaning_heating): energy 5e-7, 0.0959 - 0.4620, 0.250 h.
+# (The blast wave keeps the work in e: taken from u, its peak along B moves from +0.7% to
+# +3.2% of the grid radius. Brio-Wu is the same to four digits either way.)
+DEFAULT_CHANGES = {"borve_energy": "conservative", "cleaning": "hyperbolic"}
 
 
 @register_problem(
@@ -40,8 +45,8 @@ def orszag_tang(resolution: int = 128, *, config: Config | None = None,
     Args:
         resolution: particles per side (128).
         config: base `Config` (default: `MHD_DEFAULTS` on the seed defaults, gamma = 5/3,
-            and ``DEFAULT_CHANGES``: the Borve term's work taken from u, total energy
-            conserved exactly).
+            and ``DEFAULT_CHANGES``: the Borve term's work taken from u, divergence
+            cleaning on).
         headroom: the neighbour list's room for the flow (`jspmhd.Headroom`; None:
             ``HEADROOM``, sized for this flow).
         **config_changes: passed to ``Config.replace``.
