@@ -9,8 +9,12 @@ either side: the last ``halo`` particles of the device before it and the first `
 the one after it (periodically), received by ``ppermute``. The local rows are kept in
 increasing global order (the wrapped halo goes after the own rows on the first device and
 before them on the last), so that a cell list built on them orders every particle's
-neighbours as on one device, and the pair sums add in the same order: the sharded
-evaluation equals the single-device one bit for bit up to the cross-device reductions.
+neighbours as on one device, and the pair sums add in the same order: on the box's cell grid
+the sharded evaluation equals the single-device one bit for bit up to the cross-device
+reductions. Each device searches on a grid over its own stretch of axis 0
+(`SlabRows.local_grid`), whose cells can bin a particle on a cell edge differently by a
+rounding: the neighbours of a row may then come in another order (round-off, 1e-14 relative
+in the right-hand side of Orszag-Tang 128^2 on 4 devices).
 """
 
 from __future__ import annotations
