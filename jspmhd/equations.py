@@ -433,8 +433,9 @@ def _sharded_derivatives(particles: Particles, config: Config, acceleration,
         d = _evaluate(local, cfg, acc, rows)
         nlist = d.neighbours
         radius = cfg.neighbours.radius_factor * rows.all_max(jnp.max(p_own.h))
+        # (this device's: the halo's and its grid's; reduced with the other statistics)
         short = jnp.maximum(rows.shortfall(p_own.x, radius, cfg.box),
-                            rows.all_max(nlist.max_halo_shortfall))
+                            nlist.max_halo_shortfall)
         stats = {f.name: getattr(nlist, f.name) for f in dataclasses.fields(nlist)
                  if f.name not in _LIST_ROWS + ("capacity",)}
         stats["overflow"] = (stats["overflow"] | (short > 0)).astype(jnp.int32)

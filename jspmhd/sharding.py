@@ -36,7 +36,7 @@ from ._halo import spans, unseen_gap
 
 __all__ = ["PARTICLE_AXIS", "SlabDecomposition", "decompose", "halo_rows_for",
            "initialize", "is_main_process", "particle_mesh", "shard_particles",
-           "spatial_order", "to_host", "window_for"]
+           "spatial_order", "take_rows", "to_host", "window_for"]
 
 PARTICLE_AXIS = "particles"
 
@@ -298,12 +298,17 @@ def window_for(positions, box, devices: int, halo: int, radius: float) -> float:
         rows = np.arange(d * n_own - halo, (d + 1) * n_own + halo)
         if not periodic:
             rows = rows[(rows >= 0) & (rows < n)]
-        u = x0[rows % n]
-        if periodic:  # within half a box of the middle own particle, as on the device
-            ref = x0[d * n_own + n_own // 2]
-            u = u - length * np.round((u - ref) / length)
-        widest = max(widest, float(np.max(u) - np.min(u)))
+        # (the extent of all the rows; on a periodic axis within half a box of their middle
+        # row, the device's middle own particle, as on the device)
+        lo, hi = spans(x0[rows % n], 0, length, periodic)[:2]
+        widest = max(widest, float(hi - lo))
     return min(1.0, (widest + 2.0 * radius) / length)
+
+
+def take_rows(tree, order, n: int):
+    """Every array of ``tree`` with leading axis ``n`` taken in ``order`` (``a[order]``;
+    numpy or jax arrays, also under a trace), everything else as it is."""
+    return jax.tree.map(lambda a: a[order] if np.ndim(a) and a.shape[0] == n else a, tree)
 
 
 def decompose(particles, config, devices, halo_rows: int | None = None, ids=None,
@@ -332,7 +337,7 @@ def decompose(particles, config, devices, halo_rows: int | None = None, ids=None
     radius = cap.radius_factor * float(np.max(host.h))
     order = spatial_order(host.x, config.box, radius, ids)
     n = int(host.x.shape[0])
-    sorted_ = jax.tree.map(lambda a: a[order] if np.ndim(a) and a.shape[0] == n else a, host)
+    sorted_ = take_rows(host, order, n)
     if count == 1:
         return shard_particles(sorted_, mesh), config, order
     if n % count:

@@ -666,10 +666,9 @@ def _on_devices(carry: _Carry, devices, n: int) -> _Carry:
 def _permuted(tree, order, n: int):
     """Every array of ``tree`` with leading axis ``n`` taken in ``order`` (on the host), the
     rest as it is."""
-    from .sharding import to_host
+    from .sharding import take_rows, to_host
 
-    return jax.tree.map(lambda a: a[order] if np.ndim(a) and a.shape[0] == n else a,
-                        to_host(tree))
+    return take_rows(to_host(tree), order, n)
 
 
 def _per_particle(carry: _Carry):
@@ -698,14 +697,12 @@ def _resort_jit(carry: _Carry, config: Config) -> _Carry:
     so that each device's first and last rows are again its particles nearest to the devices
     beside it. XLA gathers the keys and the per-particle state for the sort: a re-sort, not a
     step, holds the whole state on each device for a moment."""
-    from .sharding import spatial_key
+    from .sharding import spatial_key, take_rows
 
     dec = config.decomposition
     key = spatial_key(carry.particles.x, config.box, dec.sort_cells, jnp)
     perm = jnp.lexsort((carry.ids, key))
-    n = carry.ids.shape[0]
-    particles, rates, div_B, ids = jax.tree.map(
-        lambda a: a[perm] if a.ndim and a.shape[0] == n else a, _per_particle(carry))
+    particles, rates, div_B, ids = take_rows(_per_particle(carry), perm, carry.ids.shape[0])
     return dataclasses.replace(carry, particles=particles, rates=rates, div_B=div_B, ids=ids)
 
 
