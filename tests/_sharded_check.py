@@ -1,6 +1,6 @@
 """Run by tests/test_sharding.py in a fresh process with several (host) devices.
 
-    python tests/_sharded_check.py MODE OUTDIR [RESOLUTION T_END]
+    python tests/_sharded_check.py MODE OUTDIR [RESOLUTION T_END]   (RESOLUTION: not "quick")
 
 MODE "devices": a run on one device and on every device (the slab decomposition with
 halos), written to OUTDIR, and a restart of the sharded run on the devices; MODE "quick":
@@ -40,29 +40,30 @@ def relative(a, b):
     return float(np.max(np.abs(a - b)) / max(float(np.max(np.abs(b))), 1e-300))
 
 
-p, c = jspmhd.problems.orszag_tang(resolution=resolution)
-if mode == "process":
-    jspmhd.run(p, c, t_end, output_every=t_end / 2, out=os.path.join(outdir, "multi.h5"),
-               progress=False, log=None, devices=len(jax.devices()))
-    sys.exit(0)
-
 n_dev = len(jax.devices())
 report = {"devices": n_dev}
-c = jspmhd.ensure_neighbours(p, c).replace(checks="off")  # no host callbacks in the programs
 
 
-def loss(eps, particles):
-    cfg = c.replace(tensile_eps=eps)
-    r = jspmhd.simulate(particles, cfg, 0.004, n_steps=2)
+def loss(eps, particles, cfg):
+    r = jspmhd.simulate(particles, cfg.replace(tensile_eps=eps), 0.004, n_steps=2)
     return jnp.sum(r.particles.v ** 2) + jnp.sum(r.particles.Brho ** 2), r.particles
 
 
-grad = jax.jit(jax.value_and_grad(loss, has_aux=True))
-(l1, final1), g1 = grad(jnp.asarray(0.5), p)
-(ln, finaln), gn = grad(jnp.asarray(0.5), jspmhd.sharding.shard_particles(p, n_dev))
-report["grad"] = [float(g1), float(gn)]
-report["loss"] = [float(l1), float(ln)]
-report["sharded"] = str(finaln.x.sharding)
+grad = eqx.filter_jit(jax.value_and_grad(loss, has_aux=True))
+
+if mode != "quick":
+    p, c = jspmhd.problems.orszag_tang(resolution=resolution)
+    if mode == "process":
+        jspmhd.run(p, c, t_end, output_every=t_end / 2, out=os.path.join(outdir, "multi.h5"),
+                   progress=False, log=None, devices=n_dev)
+        sys.exit(0)
+    c = jspmhd.ensure_neighbours(p, c).replace(checks="off")  # no host callbacks in programs
+    (l1, final1), g1 = grad(jnp.asarray(0.5), p, c)
+    (ln, finaln), gn = grad(jnp.asarray(0.5), jspmhd.sharding.shard_particles(p, n_dev), c)
+    report["grad"] = [float(g1), float(gn)]
+    report["loss"] = [float(l1), float(ln)]
+    report["sharded"] = str(finaln.x.sharding)
+
 if mode == "quick":
     # the slab decomposition with halos (what run(..., devices=N) uses), at 32^2 (slabs of
     # 8 columns on 4 devices), against one device on the same (slab-ordered) particles
@@ -78,13 +79,15 @@ if mode == "quick":
     report["halo_rows"] = cs.decomposition.halo_rows
     report["order_is_permutation"] = sorted(order.tolist()) == list(range(p32.n))
 
-    def loss32(eps, particles, cfg):
-        r = jspmhd.simulate(particles, cfg.replace(tensile_eps=eps), 0.004, n_steps=2)
-        return jnp.sum(r.particles.v ** 2) + jnp.sum(r.particles.Brho ** 2), r.particles
-
-    grad32 = eqx.filter_jit(jax.value_and_grad(loss32, has_aux=True))
-    (h1, fin1), k1 = grad32(jnp.asarray(0.5), p1, c32)
-    (hn, finn), kn = grad32(jnp.asarray(0.5), ps, cs)
+    (h1, fin1), k1 = grad(jnp.asarray(0.5), p1, c32)
+    (hn, finn), kn = grad(jnp.asarray(0.5), ps, cs)
+    # the same particles with the arrays partitioned by XLA (no decomposition), against the
+    # same single-device reference
+    (lx, finx), gx = grad(jnp.asarray(0.5), jspmhd.sharding.shard_particles(p1, n_dev), c32)
+    report["grad"] = [float(k1), float(gx)]
+    report["loss"] = [float(h1), float(lx)]
+    report["sharded"] = str(finx.x.sharding)
+    report["fields"] = {f: relative(getattr(finx, f), getattr(fin1, f)) for f in FIELDS}
     report["halo_grad"] = [float(k1), float(kn)]
     report["halo_loss"] = [float(h1), float(hn)]
     report["halo_sharded"] = str(finn.x.sharding)
@@ -131,10 +134,9 @@ if mode == "quick":
     dw = rhs(ps, narrow)
     report["window_narrow"] = [bool(dw.overflow), float(dw.neighbours.max_halo_shortfall)]
     try:
-        jspmhd.sharding.shard_particles(jax.tree.map(lambda a: a[1:], p), n_dev, n=p.n - 1)
+        jspmhd.sharding.shard_particles(jax.tree.map(lambda a: a[1:], p32), n_dev, n=p32.n - 1)
     except ValueError as err:
         report["uneven"] = str(err)
-    report["fields"] = {f: relative(getattr(finaln, f), getattr(final1, f)) for f in FIELDS}
     # the memory benchmark at toy size on these devices
     import importlib.util
     import pathlib

@@ -128,6 +128,29 @@ def random_state(ndim, *, n_per_axis=None, periodic=True, seed=0, config_changes
     return jspmhd.astype(p, np.float64), cfg
 
 
+# The test files that take longest, longest first (seconds summed over their tests in the
+# default run on a 2-core machine, 2026-12-22: 99, 93, 89, 76, 58, 57, 57, 46, 42, 39, 37;
+# the whole run sums to ~990 s). With ``--dist loadfile`` a file runs on one worker: they go
+# to the workers first, so that no long file starts last and leaves one worker alone at the
+# end. The other files follow in their usual order. A stale list only changes the order.
+LONGEST_FIRST = (
+    "test_sharding.py", "test_tune.py", "test_lagrangian.py", "test_neighbours.py",
+    "test_density.py", "test_problems.py", "test_cleaning.py", "test_conservation.py",
+    "test_pairs.py", "test_stability_options.py", "test_benchmarks.py",
+)
+
+
+def pytest_configure(config):
+    # pytest-xdist would otherwise order the files by their number of tests
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # (stable)
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _fresh_compilation_caches():
     """Drop JAX's compiled executables after each test module: the default run compiles

@@ -47,10 +47,11 @@ def test_mesh_arguments_are_checked():
 
 
 def test_four_devices_equal_one_device_and_gradients_agree(tmp_path):
-    """Two steps of `simulate` on 4 CPU devices equal one device to round-off in every field,
-    the state stays sharded, and the gradient of a loss through the run (w.r.t. the tensile
-    eps) is the single-device one; an uneven split is refused with a clear error."""
-    report = _check("quick", tmp_path, 4, 16)
+    """Two steps of `simulate` on 4 CPU devices (Orszag-Tang 32^2), with the particle arrays
+    partitioned by XLA and in the slab decomposition, equal one device to round-off in every
+    field, the state stays sharded, and the gradient of a loss through the run (w.r.t. the
+    tensile eps) is the single-device one; an uneven split is refused with a clear error."""
+    report = _check("quick", tmp_path, 4)
     assert report["devices"] == 4
     assert "'particles'" in report["sharded"] and "P('particles'" in report["sharded"]
     for field, err in report["fields"].items():
@@ -58,7 +59,7 @@ def test_four_devices_equal_one_device_and_gradients_agree(tmp_path):
     g1, g4 = report["grad"]
     assert g1 != 0 and abs(g4 - g1) <= 1e-12 * abs(g1)
     assert abs(report["loss"][1] - report["loss"][0]) <= 1e-12 * abs(report["loss"][0])
-    assert report["uneven"].startswith("devices: 255 particles do not split evenly over 4")
+    assert report["uneven"].startswith("devices: 1023 particles do not split evenly over 4")
     # benchmarks/bench_sharding.py at toy size: each device holds a quarter of the state and
     # receives the rest of the neighbour data by all-gathers
     one, four = report["bench"]
