@@ -104,3 +104,18 @@ def test_profile_step_runs_at_toy_size(capsys):
     assert [r["ms_per_step"] for r in rows] == sorted((r["ms_per_step"] for r in rows),
                                                       reverse=True)
     assert all(r["calls_per_step"] >= 1 and "[" in r["shape"] for r in rows)
+
+
+def test_bench_compile_runs_at_toy_size(capsys):
+    """The compile benchmark on a shock tube: the chunk compiled and run, and the stages."""
+    out = _load("bench_compile").main(["shock-tube", "--repeat", "1", "--levels", "0",
+                                       "--stages"])
+    assert out["fusions"] > 0 and out["instructions"] > out["fusions"]
+    (seconds,) = out["compile_s (level 0)"]
+    assert seconds > 0 and out["chunk_s (level 0)"] > 0
+    assert out["chunk_steps"] > 1  # the initial evaluation and steps to the first output
+    stages = out["stages_compile_s"]
+    assert list(stages) == ["build", "build+density+eos", "+gradient pass",
+                            "+force pass (RHS)"]
+    assert all(seconds > 0 for seconds in stages.values())
+    assert "stages_compile_s" in capsys.readouterr().out
