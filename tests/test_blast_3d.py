@@ -106,7 +106,8 @@ def _along_across(q, resolution):
 
 def test_blast_wave_ndim3_from_the_registry_is_symmetric():
     """``blast-wave`` with ``ndim=3`` (the CLI's ``--set ndim=3``) at 10^3 for a few steps:
-    the state keeps the mirror symmetries of the setup to round-off."""
+    the state keeps the mirror symmetries of the setup to round-off, and the total energy
+    too (the reduced form of the validation below)."""
     spec = get_problem("blast-wave")
     assert spec.ndim is None and spec.parameters["ndim"] == 2
     p, q, diag = _blast(10, 2e-3, 0.2)
@@ -114,6 +115,7 @@ def test_blast_wave_ndim3_from_the_registry_is_symmetric():
     assert float(np.max(np.abs(np.asarray(q.v)))) > 1.0  # it has moved
     for name, errs in _symmetry_errors(p, q, 10).items():
         assert max(errs) < 1e-10, (name, errs)
+    assert validation.energy_error(diag) < 1e-12
 
 
 @pytest.mark.slow
@@ -125,13 +127,15 @@ def test_blast_wave_3d_validation(resolution, tmp_path):
 
     * mirror symmetry of the box (x, y, z reflections, y <-> z) to 1e-8 (measured 4e-15,
       2.5e-14, 4.1e-14);
-    * total energy (total energy equation, Borve work kept in e) to 1e-3 (measured 1.0e-3,
-      4.1e-4, 2.3e-4);
+    * total energy (total energy equation; in 3D the problem takes the Borve term's work
+      from u, ``borve_energy="conservative"``) to round-off, 1e-12 (measured 4.2e-16 at 32^3
+      and 64^3; with the work kept in e it was 1.0e-3, 4.1e-4, 2.3e-4 at 16^3-32^3 and
+      1.04e-3 at 64^3, which failed the 1e-3 this test then asked for);
     * the field channels the flow: along B the peak speed is at least 5% above that across B
-      and the density peak higher (measured 1.10, 1.11, 1.09 and density 1.213 / 1.191,
-      1.627 / 1.530, 1.953 / 1.729), while the outer (fast) shock is almost round: the
-      shocked gas (P > 1.5) reaches as far along as across B to 5% (measured 0.998, 0.997,
-      0.997).
+      and the density peak higher (measured 1.09 and density 1.963 / 1.733 at 32^3, 1.16 and
+      2.683 / 2.087 at 64^3; with the work in e 1.09, 1.953 / 1.729 and 1.15, 2.630 / 2.085),
+      while the outer (fast) shock is almost round: the shocked gas (P > 1.5) reaches as far
+      along as across B to 5% (measured 0.997 at both sizes).
 
     The run is compiled with LLVM's optimisations, in a subprocess (`_blast_optimised`).
     32^3 runs in 90-140 s on two CPU cores (44 steps). The neighbour list's cells are as
@@ -139,15 +143,12 @@ def test_blast_wave_3d_validation(resolution, tmp_path):
     particle tests ~27 x 500 candidates: the build used to ask for 51 GB at 64^3 (26 GB at
     48^3, `blast_wave_3d`'s default size) and ran out of memory; its distance test now runs
     in blocks of rows (48^3 past the re-allocation: 2 GB resident, ~7 s per step), so 64^3
-    fits. Run once at 64^3 (8 min here, 81 steps): symmetry 3.4e-13, speed ratio 1.15,
-    density 2.630 / 2.085, roundness 0.997, but the total-energy error is 1.04e-3, above this
-    test's bound, so 64^3 fails. Its error grows smoothly through the run (2.6e-5 at
-    t = 0.0067, 5.7e-4 at 0.0136), not in a jump; why it is 4.5x the 32^3 one is not known.
+    fits: 7 min here, 80 steps, symmetry 3.1e-13.
     """
     p, q, diag = _blast_optimised(resolution, 0.02, 0.1, tmp_path)
     for name, errs in _symmetry_errors(p, q, resolution).items():
         assert max(errs) < 1e-8, (name, errs)
-    assert validation.energy_error(diag) < 1e-3
+    assert validation.energy_error(diag) < 1e-12
     m = _along_across(q, resolution)
     (rho_par, v_par, r_par), (rho_perp, v_perp, r_perp) = m["along"], m["across"]
     assert v_par > 1.05 * v_perp and rho_par > rho_perp, m

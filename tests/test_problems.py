@@ -263,7 +263,8 @@ def test_blast_wave_defaults_follow_ndim(monkeypatch):
 
 def test_blast_wave_3d_sets_up_and_conserves():
     """The registered 3D problem: a hot sphere in a periodic cube; its conservative equations
-    (config.ideal()) keep momentum and energy to round-off, and it steps."""
+    (config.ideal()) keep momentum and energy to round-off, so does its whole config (the
+    Borve work from u), and it steps."""
     from conftest import energy_residual
 
     p, c = get_problem("blast-wave-3d").setup(resolution=10)
@@ -280,6 +281,21 @@ def test_blast_wave_3d_sets_up_and_conserves():
     dvdt = np.asarray(d.dvdt)
     assert np.max(np.abs(np.sum(m * dvdt, 0))) < 1e-12 * np.sum(m * np.abs(dvdt))
     assert energy_residual(q, d) < 1e-12
+    # with every term of the problem's own config (dissipation, the Borve term): in 3D the
+    # Borve term's work comes from u, so the total energy is conserved to round-off too; a
+    # field with div B != 0 (perturbed B/rho) makes that work non-zero, and with its work in
+    # e (the 2D problem's choice) the rate is off
+    assert c.borve_correction and c.borve_energy == "conservative"
+    assert get_problem("blast-wave").setup(resolution=20)[1].borve_energy == "kinetic"
+    rng = np.random.default_rng(1)
+    brho = np.asarray(p.Brho) * (1.0 + 0.2 * rng.standard_normal((p.n, 3)))
+    rho = np.asarray(p.rho)
+    e = (np.asarray(p.energy) + 0.5 * np.sum(v**2, 1)
+         + 0.5 * rho * (np.sum(brho**2, 1) - np.sum(np.asarray(p.Brho) ** 2, 1)))
+    q = eqx.tree_at(lambda s: (s.v, s.Brho, s.energy), p,
+                    (jnp.asarray(v), jnp.asarray(brho), jnp.asarray(e)))
+    assert energy_residual(q, jspmhd.derivatives(q, c)) < 1e-12
+    assert energy_residual(q, jspmhd.derivatives(q, c.replace(borve_energy="kinetic"))) > 1e-9
     res = simulate(p, c, 2e-4)
     assert bool(res.complete) and not bool(res.overflow) and int(res.steps) > 0
 

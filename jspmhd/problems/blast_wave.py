@@ -63,7 +63,9 @@ def blast_wave(
             equation, and the Cullen & Dehnen viscosity switch up to alpha = 2: at 100^2 it
             puts the density peak 0.70% / -0.73% from the grid solution's radius along /
             across the field, closest pair 0.29 h, total-energy error 2.5e-3, against
-            +2.93% / +3.08%, 0.23 h and 3.2e-3 with the Morris & Monaghan switch);
+            +2.93% / +3.08%, 0.23 h and 3.2e-3 with the Morris & Monaghan switch; in 3D
+            also ``borve_energy="conservative"``: the total energy is conserved to
+            round-off, with the same peaks to 3 digits at 32^3);
         headroom: the neighbour list's room for the flow (`jspmhd.Headroom`; None: in 2D
             ``HEADROOM_2D``, sized for the default problem, in 3D the general `Headroom()`).
         **config_changes: passed to ``Config.replace``.
@@ -82,6 +84,12 @@ def blast_wave(
     box = Box([-0.5] * ndim, [0.5] * ndim, periodic=True)
     if config is None:
         config_changes.setdefault("viscosity", CullenDehnen(alpha_min=0.0, alpha_max=2.0))
+        if ndim == 3:
+            # the Borve term's work taken from u: the total energy to round-off (32^3:
+            # 4e-16 instead of 2.3e-4; 64^3: 1.04e-3 kept in e), the peaks and the shock's
+            # roundness the same to 3 digits (in 2D it would move the peak along B from
+            # +0.7% to +3.2% of the grid solution's radius, so 2D keeps the work in e)
+            config_changes.setdefault("borve_energy", "conservative")
     config = default_config(box, config, gamma=gamma, **config_changes)
     x = lattice(box, resolution)
     n = x.shape[0]
