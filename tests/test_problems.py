@@ -287,15 +287,11 @@ def test_blast_wave_3d_sets_up_and_conserves():
     # e (the 2D problem's choice) the rate is off
     assert c.borve_correction and c.borve_energy == "conservative"
     assert get_problem("blast-wave").setup(resolution=20)[1].borve_energy == "kinetic"
-    rng = np.random.default_rng(1)
-    brho = np.asarray(p.Brho) * (1.0 + 0.2 * rng.standard_normal((p.n, 3)))
-    rho = np.asarray(p.rho)
-    e = (np.asarray(p.energy) + 0.5 * np.sum(v**2, 1)
-         + 0.5 * rho * (np.sum(brho**2, 1) - np.sum(np.asarray(p.Brho) ** 2, 1)))
-    q = eqx.tree_at(lambda s: (s.v, s.Brho, s.energy), p,
-                    (jnp.asarray(v), jnp.asarray(brho), jnp.asarray(e)))
-    assert energy_residual(q, jspmhd.derivatives(q, c)) < 1e-12
-    assert energy_residual(q, jspmhd.derivatives(q, c.replace(borve_energy="kinetic"))) > 1e-9
+    B = np.asarray(p.Brho * p.rho[:, None])
+    B = B * (1.0 + 0.2 * np.random.default_rng(1).standard_normal((p.n, 3)))
+    q, cq = jspmhd.make_particles(c, p.x, p.m, v=v, B=B, P=p.pressure, h=p.h)
+    assert energy_residual(q, jspmhd.derivatives(q, cq)) < 1e-12
+    assert energy_residual(q, jspmhd.derivatives(q, cq.replace(borve_energy="kinetic"))) > 1e-9
     res = simulate(p, c, 2e-4)
     assert bool(res.complete) and not bool(res.overflow) and int(res.steps) > 0
 
