@@ -31,6 +31,7 @@ import time
 
 os.environ["JSPMHD_COMPILATION_CACHE"] = "0"
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))  # (bench_rhs's stages)
 
 import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
@@ -82,20 +83,14 @@ def _best_compile(lowered, repeat: int, options: dict | None = None):
 
 
 def stage_compile_times(particles, config, repeat: int) -> dict:
-    """Fastest compile (s) of the stages of one evaluation, each program alone."""
-    from jspmhd import equations as jeq
-    from jspmhd import neighbours as nb
+    """Fastest compile (s) of the stages of one evaluation (`bench_rhs.stages`), each
+    program alone."""
+    from bench_rhs import stages
 
-    stages = {
-        "build": (lambda x, h: nb.build(config.neighbours, x, h, config.box),
-                  (particles.x, particles.h)),
-        "build+density+eos": (jeq._solved_state, (particles, config)),
-        "+gradient pass": (lambda p, c: jeq._gradient_pass(p, c, jeq._solved_state(p, c)),
-                           (particles, config)),
-        "+force pass (RHS)": (jeq._derivatives, (particles, config)),
-    }
-    return {name: round(_best_compile(eqx.filter_jit(fn).lower(*args), repeat)[0], 3)
-            for name, (fn, args) in stages.items()}
+    labels = {"build": "build", "solved": "build+density+eos",
+              "to_gradients": "+gradient pass", "rhs": "+force pass (RHS)"}
+    return {labels[name]: round(_best_compile(eqx.filter_jit(fn).lower(*args), repeat)[0], 3)
+            for name, (fn, args) in stages(particles, config).items()}
 
 
 def main(argv=None) -> dict:

@@ -61,21 +61,35 @@ def _state(args):
     return particles, config, label
 
 
+def stages(particles, config) -> dict:
+    """The cumulative stages of one evaluation, each a program of its own, as
+    {name: (function, arguments)}: the neighbour build ("build"), the build with the h solve
+    and the equation of state ("solved"), with the gradient pass ("to_gradients"), and the
+    whole right-hand side ("rhs"); a stage's share is its difference to the one before."""
+    cap = config.neighbours
+    return {
+        "build": (lambda x, h: nb.build(cap, x, h, config.box), (particles.x, particles.h)),
+        "solved": (jeq._solved_state, (particles, config)),
+        "to_gradients": (lambda p, c: jeq._gradient_pass(p, c, jeq._solved_state(p, c)),
+                         (particles, config)),
+        "rhs": (jeq._derivatives, (particles, config)),
+    }
+
+
 def breakdown(particles, config, repeats) -> dict:
     """Per-stage times (s) of one evaluation, and the count statistics."""
-    cap = config.neighbours
-    build = jax.jit(lambda x, h: nb.build(cap, x, h, config.box))
+    fns = {name: eqx.filter_jit(fn) for name, (fn, _) in stages(particles, config).items()}
+    build = fns["build"]
     nl = build(particles.x, particles.h)
     dense = nl.dense()
     dens = eqx.filter_jit(lambda x, m, idx, h: density_on_list(x, m, idx, h, config)[2])
     d = dens(particles.x, particles.m, dense, particles.h)
-    rhs = eqx.filter_jit(jeq._derivatives)
+    rhs = fns["rhs"]
     t0 = time.perf_counter()
     full = jax.block_until_ready(rhs(particles, config))
     compile_s = time.perf_counter() - t0
-    solved = eqx.filter_jit(jeq._solved_state)
-    to_gradients = eqx.filter_jit(
-        lambda p, c: jeq._gradient_pass(p, c, jeq._solved_state(p, c)))
+    solved = fns["solved"]
+    to_gradients = fns["to_gradients"]
     integrator = Leapfrog()
     step = eqx.filter_jit(lambda c: _take_step(integrator, config, c, c.rates.dt,
                                                c.t + c.rates.dt))
@@ -91,7 +105,7 @@ def breakdown(particles, config, repeats) -> dict:
         rhs=_time(lambda: rhs(particles, config), repeats),
         step=_time(lambda: step(carry), repeats),
         iterations=int(d.info[0]), mean_count=float(jnp.mean(nl.count)),
-        max_count=int(nl.max_count), heavy=int(nl.max_tail_rows), capacity=cap,
+        max_count=int(nl.max_count), heavy=int(nl.max_tail_rows), capacity=config.neighbours,
         overflow=bool(full.overflow),
     )
     out["gradients"] = out["to_gradients"] - out["solved"]
