@@ -29,7 +29,13 @@ from jaxtyping import Array
 
 from ._config import Config
 from ._state import Particles
-from .equations import Derivatives, _derivatives, _used_acceleration, internal_energy
+from .equations import (
+    Derivatives,
+    _derivatives,
+    _used_acceleration,
+    _uses_acceleration,
+    internal_energy,
+)
 
 __all__ = [
     "AbstractIntegrator",
@@ -147,6 +153,10 @@ def evaluate(particles: Particles, config: Config, acceleration=None) -> Derivat
 
     Inlined into the caller's trace (`jax.jit` with ``inline=True``: the same program as
     without it, traced once per shapes and static settings)."""
+    if acceleration is None and _uses_acceleration(config):
+        # zero as an array, not None: the initial evaluation (the loop state's shapes) and
+        # the loop's steps then trace one evaluation, which the second reuses
+        acceleration = jnp.zeros_like(particles.v)
     return _inlined_derivatives(particles, config, _used_acceleration(config, acceleration))
 
 

@@ -200,3 +200,27 @@ def test_first_slot_of_a_pending_loop_is_init(integrator):
             assert np.array_equal(a, b)
     # a wrap of in-box positions is the identity (mod would move them by an ulp here)
     assert np.array_equal(np.asarray(box.wrap(p.x)), np.asarray(p.x))
+
+
+def test_a_run_traces_its_evaluation_once(monkeypatch):
+    """`run` traces the loop state's shapes (the initial evaluation) and then the chunk's
+    loop, whose evaluation reuses the first trace (`integrate.evaluate` is an inlined jit):
+    one trace of the right-hand side per run, also where a switch reads the previous step's
+    acceleration (Cullen & Dehnen, the blast wave's default: the initial evaluation passed
+    None for it and the steps an array, so the right-hand side was traced twice, ~0.2 s of
+    a first blast run). The size is used by no other test (no in-memory cache hit)."""
+    from jspmhd import equations
+    from jspmhd.problems import blast_wave
+
+    traced = []
+    original = equations._evaluate
+
+    def counting(*args, **kwargs):
+        traced.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(equations, "_evaluate", counting)
+    particles, config = blast_wave(resolution=22)
+    assert isinstance(config.viscosity, jspmhd.switches.CullenDehnen)
+    jspmhd.run(particles, config, 2e-4, progress=False, log=None)
+    assert len(traced) == 1
