@@ -12,10 +12,10 @@ from typing import Any
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from ._host import as_float as _float
 from ._state import Box
 from .eos import EOS, AbstractEOS, IdealGas
 from .kernels import KERNELS, AbstractKernel, CubicSpline, get_kernel
@@ -38,11 +38,6 @@ CLEANING = ("none", "hyperbolic")
 CLEANING_SPEEDS = ("local", "global")
 
 
-def _float(x):
-    """A float array; keeps the precision of a floating-point array (float32 runs)."""
-    if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating):
-        return jnp.asarray(x)
-    return jnp.asarray(x, dtype=float)
 
 
 def _concrete(x) -> np.ndarray | None:

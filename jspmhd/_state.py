@@ -8,6 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from ._host import is_traced, to_device, zeros
+
 __all__ = ["Box", "Particles", "astype"]
 
 
@@ -25,8 +27,11 @@ class Box(eqx.Module):
     periodic: tuple[bool, ...] = eqx.field(static=True)
 
     def __init__(self, lower, upper, periodic=True):
-        lower = jnp.atleast_1d(jnp.asarray(lower, dtype=float))
-        upper = jnp.atleast_1d(jnp.asarray(upper, dtype=float))
+        # (numpy for host values: eager jax.numpy would compile each conversion)
+        lower = (jnp.atleast_1d(jnp.asarray(lower, dtype=float)) if is_traced(lower)
+                 else to_device(np.atleast_1d(np.asarray(lower, dtype=float)), float))
+        upper = (jnp.atleast_1d(jnp.asarray(upper, dtype=float)) if is_traced(upper)
+                 else to_device(np.atleast_1d(np.asarray(upper, dtype=float)), float))
         if lower.shape != upper.shape or lower.ndim != 1 or lower.shape[0] not in (1, 2, 3):
             raise ValueError(
                 f"box: lower and upper must have the same shape (ndim,) with ndim in 1, 2, 3; "
@@ -52,11 +57,15 @@ class Box(eqx.Module):
     @property
     def size(self) -> Array:
         """Edge lengths, shape (ndim,)."""
-        return self.upper - self.lower
+        if is_traced(self.lower, self.upper):
+            return self.upper - self.lower
+        # a concrete box (host code): the difference in numpy, no compiled subtraction
+        return to_device(np.asarray(self.upper) - np.asarray(self.lower))
 
     @property
     def volume(self) -> Array:
-        return jnp.prod(self.size)
+        size = self.size
+        return jnp.prod(size) if is_traced(size) else to_device(np.prod(np.asarray(size)))
 
     def check_support(self, radius: float) -> None:
         """Raise ValueError if a periodic axis is shorter than twice ``radius`` (the
@@ -78,13 +87,17 @@ class Box(eqx.Module):
 
     def wrap(self, x: Array) -> Array:
         """Map positions (..., ndim) into [lower, upper) on periodic axes."""
-        per = jnp.asarray(self.periodic)
-        lower, upper = jnp.asarray(self.lower), jnp.asarray(self.upper)
+        # host values (a setup's positions) in numpy, the same arithmetic: nothing compiled
+        xp = jnp if is_traced(x, self.lower, self.upper) else np
+        per = xp.asarray(self.periodic)
+        lower, upper = xp.asarray(self.lower), xp.asarray(self.upper)
+        x = xp.asarray(x)
         inside = (x >= lower) & (x < upper)
-        wrapped = lower + jnp.mod(x - lower, self.size)
+        wrapped = lower + xp.mod(x - lower, upper - lower)
         # positions already in the box are kept bit for bit (lower + mod(x - lower) moves
         # them by an ulp when lower != 0)
-        return jnp.where(per & ~inside, wrapped, x)
+        out = xp.where(per & ~inside, wrapped, x)
+        return out if xp is jnp else to_device(out)
 
 
 class Particles(eqx.Module):
@@ -134,8 +147,12 @@ class Particles(eqx.Module):
         self.h, self.rho, self.alpha, self.alpha_B, self.alpha_u = h, rho, alpha, alpha_B, alpha_u
         self.pressure, self.fixed, self.energy_variable = pressure, fixed, energy_variable
         if psi is None:  # no cleaning field given: zeros shaped and typed like rho
-            psi = (np.zeros(np.shape(rho), np.asarray(rho).dtype) if isinstance(rho, np.ndarray)
-                   else jnp.zeros_like(rho))
+            if isinstance(rho, np.ndarray):
+                psi = np.zeros(rho.shape, rho.dtype)
+            elif isinstance(rho, jax.Array) and not is_traced(rho):
+                psi = zeros(rho.shape, rho.dtype)  # (made on the host: nothing compiled)
+            else:
+                psi = jnp.zeros_like(rho)
         self.psi = psi
 
     @property

@@ -8,13 +8,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array
 
-
-def _as_float(x):
-    """A float array; keeps the precision of a floating-point array (float32 runs)."""
-    if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating):
-        return jnp.asarray(x)
-    return jnp.asarray(x, dtype=float)
-
+from ._host import as_float as _as_float
 
 __all__ = ["AbstractEOS", "IdealGas", "Isothermal", "EOS", "register_eos"]
 

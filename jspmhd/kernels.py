@@ -75,7 +75,8 @@ class AbstractKernel(eqx.Module):
         """sigma_nu such that W integrates to 1 in ``ndim`` dimensions."""
         if ndim not in (1, 2, 3):
             raise ValueError(f"ndim must be 1, 2 or 3, got {ndim}")
-        return _normalisation(type(self), ndim)
+        known = _NORMALISATIONS.get(type(self))
+        return known[ndim - 1] if known is not None else _normalisation(type(self), ndim)
 
     def value(self, r: ArrayLike, h: ArrayLike, ndim: int) -> Array:
         """W(r, h), broadcasting r and h."""
@@ -156,6 +157,16 @@ class WendlandC4(AbstractKernel):
         # d/ds [t^6 (1 + 6 s + 35/3 s^2)] = -56/3 s (1 + 5 s) t^5; dq = 2 ds
         return 0.5 * (-(56.0 / 3.0) * s * (1.0 + 5.0 * s) * t**5)
 
+
+# sigma_nu (1D, 2D, 3D) of the built-in kernels as `_normalisation`'s quadrature gives them in
+# float64 at XLA's default optimisation level, to the bit (tests/test_kernels.py recomputes
+# them): a process then compiles no kernel evaluation for them (~50 ms of a problem's first
+# setup). A user's kernel, or a subclass of these, is integrated.
+_NORMALISATIONS: dict[type, tuple[float, float, float]] = {
+    CubicSpline: (0.6666666666666667, 0.45472840883398724, 0.3183098861837907),
+    QuinticSpline: (0.008333333333333335, 0.0046614418478797826, 0.0026525823848649226),
+    WendlandC4: (0.84375, 0.7161972439135305, 0.6154820064881895),
+}
 
 KERNELS: dict[str, type[AbstractKernel]] = {
     "cubic": CubicSpline,

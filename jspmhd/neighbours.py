@@ -63,6 +63,7 @@ import dataclasses
 import functools
 import itertools
 import math
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -70,6 +71,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from ._host import to_device
 from ._pairs import materialise
 from ._state import Box
 
@@ -389,18 +391,19 @@ def _layout(t: int):
                 bits=per_word * chunk)
 
 
-def _cell_widths(cells_per_axis, box: Box):
-    return box.size / jnp.asarray(cells_per_axis, dtype=box.size.dtype)
+def _cell_widths(cells_per_axis, box: Box, xp=jnp):
+    return box.size / xp.asarray(cells_per_axis, dtype=box.size.dtype)
 
 
-def _bin(cells_per_axis, xw, box: Box):
-    """Flat cell index (N,) int32 of wrapped positions xw (N, ndim); clamped into the grid."""
+def _bin(cells_per_axis, xw, box: Box, xp=jnp):
+    """Flat cell index (N,) int32 of wrapped positions xw (N, ndim); clamped into the grid
+    (``xp=np``: in numpy, with a `_host_box`)."""
     nc = tuple(cells_per_axis)
-    w = _cell_widths(nc, box)
-    ci = jnp.nan_to_num(jnp.floor((xw - box.lower) / w))  # NaN (a broken state): cell 0
-    ci = jnp.clip(ci, 0, jnp.asarray(nc, dtype=ci.dtype) - 1).astype(jnp.int32)
+    w = _cell_widths(nc, box, xp)
+    ci = xp.nan_to_num(xp.floor((xw - box.lower) / w))  # NaN (a broken state): cell 0
+    ci = xp.clip(ci, 0, xp.asarray(nc, dtype=ci.dtype) - 1).astype(np.int32)
     strides = _strides(nc).astype(np.int32)
-    return jnp.sum(ci * jnp.asarray(strides), axis=-1, dtype=jnp.int32)
+    return xp.sum(ci * xp.asarray(strides), axis=-1, dtype=np.int32)
 
 
 def _select_bit(word, rank):
@@ -429,14 +432,15 @@ def _append(a, value):
     return jnp.concatenate([a, jnp.full((1,), value, a.dtype)])
 
 
-def _wrap(x, box: Box):
+def _wrap(x, box: Box, xp=jnp):
     """Positions (N, ndim) wrapped into the box on periodic axes (lower + (x - lower) mod L,
-    with the mod as a floor, cheaper than ``jnp.mod``); [lower, upper] up to rounding."""
+    with the mod as a floor, cheaper than ``jnp.mod``); [lower, upper] up to rounding
+    (``xp=np``: in numpy, with a `_host_box`)."""
     if not any(box.periodic):
         return x
     rel = x - box.lower
-    wrapped = box.lower + (rel - box.size * jnp.floor(rel / box.size))
-    return jnp.where(jnp.asarray(box.periodic), wrapped, x)
+    wrapped = box.lower + (rel - box.size * xp.floor(rel / box.size))
+    return xp.where(xp.asarray(box.periodic), wrapped, x)
 
 
 def _image_count(d, length, xp=jnp):
@@ -938,10 +942,26 @@ def _grid(box: Box, width: float, n_particles: int, max_cells):
         width *= 1.1
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _wrap_and_bin(cells_per_axis, x, box):
-    xw = _wrap(x, box)
-    return xw, _bin(cells_per_axis, xw, box)
+class _HostBox(NamedTuple):
+    lower: np.ndarray
+    size: np.ndarray
+    periodic: tuple[bool, ...]
+
+
+def _host_box(box: Box, dtype) -> _HostBox:
+    """The box's bounds as numpy arrays of ``dtype`` (for `_wrap` / `_bin` with ``xp=np``)."""
+    lower = np.asarray(box.lower).astype(dtype)
+    return _HostBox(lower, np.asarray(box.upper).astype(dtype) - lower, box.periodic)
+
+
+def _wrap_and_bin(cells_per_axis, positions, box):
+    """Wrapped positions (N, ndim) and flat cell indices (N,) in numpy, with `build`'s
+    arithmetic (host-side sizing: a compiled version cost a compile per grid, 50 ms each
+    in a fresh process)."""
+    x = np.asarray(positions)
+    hb = _host_box(box, x.dtype)
+    xw = _wrap(x, hb, np)
+    return xw, _bin(tuple(cells_per_axis), xw, hb, np)
 
 
 # above this many candidate pairs (particles times their stencil's occupancy) the neighbour
@@ -957,8 +977,7 @@ def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True):
     at a time so that memory stays O(N * cell occupancy), or for many candidate pairs
     (``_COMPILED_COUNT_PAIRS``) with `build` itself (its ``count``, exact at any row width
     when no cell or stencil overflows)."""
-    xw, cells = _wrap_and_bin(tuple(cells_per_axis), jnp.asarray(positions), box)
-    xw, cells = np.asarray(xw), np.asarray(cells)
+    xw, cells = _wrap_and_bin(cells_per_axis, positions, box)
     r2_own = (factor * np.asarray(h, dtype=xw.dtype)) ** 2
     n = xw.shape[0]
     n_cells = int(np.prod(cells_per_axis))
@@ -972,8 +991,8 @@ def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True):
         # rounded up (the counts stay exact) so that similar states share the compiled probe
         probe = NeighbourCapacity(1, _round_up(occupancy, 8), cells_per_axis, factor, 0.0,
                                   stencil_capacity=_round_up(stencil_occupancy, 8))
-        x = jnp.asarray(positions)
-        listed = build(probe, x, jnp.asarray(h, dtype=x.dtype), box)
+        x = to_device(positions)
+        listed = build(probe, x, to_device(h, x.dtype), box)
         return occupancy, stencil_occupancy, np.asarray(listed.count).astype(np.int64)
     order = np.argsort(cells, kind="stable")
     start = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -1057,7 +1076,7 @@ def _wide_counts(cells_per_axis, coarse_cells_per_axis, positions, h, box, facto
     limit = min(size[d] / c for d, c in enumerate(cells_per_axis) if c > 1)
     radius = factor * np.asarray(h, dtype=float)
     wide = radius * (1.0 + _WIDTH_TOL) >= limit
-    _, cells = _wrap_and_bin(tuple(coarse_cells_per_axis), jnp.asarray(positions), box)
+    _, cells = _wrap_and_bin(coarse_cells_per_axis, positions, box)
     m_c = int(np.prod(coarse_cells_per_axis))
     per_cell = np.append(np.bincount(np.asarray(cells)[wide], minlength=m_c), 0)
     nbr = _stencil(coarse_cells_per_axis, box.periodic)[:m_c]
@@ -1080,8 +1099,8 @@ def _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier
     times as wide as the counts need. ``min_wide_rows``: (two grids) at least this many wide
     rows, and ``wide_stencil`` times as many wide candidates (room for particles that become
     wide later)."""
-    x = jnp.asarray(positions)
-    h = jnp.asarray(h, dtype=x.dtype)
+    x = np.asarray(positions)  # (host side: numpy, nothing compiled)
+    h = np.asarray(h, dtype=x.dtype)
     probe = NeighbourCapacity(1, 1, cells_per_axis, support, skin)
     n = x.shape[0]
     occupancy = multiplier if occupancy_multiplier is None else occupancy_multiplier

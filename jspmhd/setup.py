@@ -11,6 +11,7 @@ import numpy as np
 from . import _aot
 from . import neighbours as _nb
 from ._config import Config
+from ._host import to_device
 from ._state import Box, Particles
 from .density import density_on_list, unconverged
 
@@ -197,12 +198,12 @@ def make_particles(
     P = None if P is None else np.broadcast_to(np.asarray(P, dtype=float), (n,))
     fixed = np.zeros((n,), bool) if fixed is None else np.asarray(fixed, bool)
     # (np.ascontiguousarray: a broadcast view would be expanded by a compiled broadcast)
-    arrays = {k: jnp.asarray(np.ascontiguousarray(a))
+    arrays = {k: to_device(np.ascontiguousarray(a))
               for k, a in dict(x=x, v=v, m=m, B=B, u=u, P=P, fixed=fixed).items()
               if a is not None}
     arrays.update(_thermodynamics(config, rho, arrays.pop("u", None), arrays.pop("P", None),
                                   arrays["v"], arrays.pop("B")))
-    particles = Particles(**arrays, h=jnp.asarray(h), rho=jnp.asarray(rho),
+    particles = Particles(**arrays, h=to_device(h), rho=to_device(rho),
                           energy_variable=config.energy_variable)
     return particles, config.replace(neighbours=capacity)
 

@@ -67,7 +67,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
-from . import _aot
+from . import _aot, _host
 from . import neighbours as _nb
 from ._checks import OVERFLOW, checked, is_concrete
 from ._config import Config
@@ -168,16 +168,21 @@ def _placeholder_carry(integrator, particles, config, t, step, rates=None, div_B
     """A loop state without an evaluation: zero rates (or ``rates``), diagnostics row and
     list statistics (traced shapes only, nothing is evaluated)."""
     dtype = particles.x.dtype
-    t, step = jnp.asarray(t, dtype), jnp.asarray(step, jnp.int32)
+    # outside a trace (the run driver) the placeholders are made on the host: eagerly,
+    # jnp.zeros compiles a broadcast per shape; inside one, numpy arrays would be constants
+    host = not _host.is_traced(particles, config, t, step, rates, div_B)
+    asarray = _host.to_device if host else jnp.asarray
+    zeros = _host.zeros if host else jnp.zeros
+    t, step = asarray(t, dtype), asarray(step, jnp.int32)
     shapes = _aot.output_shapes("initial-carry", _initial_carry,
                                 (integrator, particles, config, t, step))
-    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
-                         (shapes.row, shapes.nb_stats, shapes.rates, shapes.div_B))
+    filled = jax.tree.map(lambda s: zeros(s.shape, s.dtype),
+                          (shapes.row, shapes.nb_stats, shapes.rates, shapes.div_B))
     return _Carry(
-        particles=particles, rates=zeros[2] if rates is None else rates, t=t, step=step,
-        div_B=zeros[3] if div_B is None else jnp.asarray(div_B, dtype),
-        overflow=jnp.zeros((), bool), nb_stats=zeros[1], row=zeros[0],
-        unconverged=jnp.zeros((), bool), pending=jnp.asarray(pending, bool),
+        particles=particles, rates=filled[2] if rates is None else rates, t=t, step=step,
+        div_B=filled[3] if div_B is None else asarray(div_B, dtype),
+        overflow=zeros((), bool), nb_stats=filled[1], row=filled[0],
+        unconverged=zeros((), bool), pending=asarray(pending, bool),
     )
 
 
@@ -1062,19 +1067,20 @@ def run(
         if restart:
             # (shapes traced with the chunks' config, whose trace of the evaluation the
             # chunk then reuses)
+            t0_arr = _host.to_device(t_start, dtype)
             carry = _on_devices(_with_ids(_restart_carry(
-                integrator, particles, chunk_config, restart["rates"],
-                jnp.asarray(t_start, dtype), restart["step"], restart["div_B"]), ids), devices, n)
+                integrator, particles, chunk_config, restart["rates"], t0_arr,
+                restart["step"], restart["div_B"]), ids), devices, n)
             index = int(restart["index"])
         else:
-            t0_arr = jnp.asarray(0.0, dtype)
+            t0_arr = _host.to_device(0.0, dtype)
             # the initial evaluation is the first slot of a chunk that ends at t = 0: the
             # same compiled program as the steps (one compile, not two); the pending state's
             # shapes do not depend on the neighbour capacity, so every attempt starts from it
             # (traced with the chunks' config, so that the chunk reuses its trace of the
             # evaluation)
             pending = _on_devices(_with_ids(_pending_carry(integrator, particles, chunk_config,
-                                                           t0_arr, jnp.asarray(0, jnp.int32)),
+                                                           t0_arr, _host.to_device(0, jnp.int32)),
                                             ids), devices, n)
             for attempt in range(10):
                 carry, _ = compiled("chunk", _chunk_fn, integrator, chunk_config,

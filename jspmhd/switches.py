@@ -15,6 +15,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array
 
+from ._host import as_float as _as_float
+
 __all__ = [
     "SwitchInputs",
     "AbstractSwitch",
@@ -66,11 +68,6 @@ class SwitchInputs(eqx.Module):
     div_v_rate: Array | None = None
 
 
-def _as_float(x):
-    """A float array; keeps the precision of a floating-point array (float32 runs)."""
-    if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating):
-        return jnp.asarray(x)
-    return jnp.asarray(x, dtype=float)
 
 
 class AbstractSwitch(eqx.Module):

@@ -41,6 +41,23 @@ def test_normalisation(kernel, ndim):
     assert abs(total - 1.0) < 1e-10
 
 
+@pytest.mark.parametrize("kernel", ALL, ids=lambda k: type(k).__name__)
+@pytest.mark.parametrize("ndim", [1, 2, 3])
+def test_stored_normalisation_is_the_quadrature_to_the_bit(kernel, ndim):
+    """The built-in kernels' sigma_nu are stored (no compiled evaluation in every process);
+    they must be what the quadrature of `kernel.shape` gives (its last bit moves with XLA's
+    optimisation level: the tests compile at level 0, the values are level 3's), and a
+    subclass (another shape) must be integrated, not given its parent's value."""
+    computed = kernels._normalisation.__wrapped__(type(kernel), ndim)
+    assert kernel.normalisation(ndim) == pytest.approx(computed, rel=4e-16)
+
+    class Doubled(type(kernel)):
+        def shape(self, q):
+            return 2.0 * super().shape(q)
+
+    assert Doubled().normalisation(ndim) == pytest.approx(computed / 2.0, rel=1e-14)
+
+
 @pytest.mark.parametrize("ndim", [1, 2, 3])
 def test_cubic_second_moment(ndim):
     kernel, h = kernels.CubicSpline(), 0.37

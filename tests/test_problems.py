@@ -423,3 +423,45 @@ def test_shock_tube_headroom_skin_covers_the_first_steps():
         jspmhd.run(p, c, 0.02, output_every=0.02, progress=False, log=logs.append)
         events[name] = [line for line in logs if "re-allocated" in line]
     assert events["tube"] == [] and len(events["general"]) >= 1, events
+
+
+def _compiled_programs(fn):
+    """Names of the XLA programs compiled while ``fn()`` runs (JAX's compile log)."""
+    import logging
+
+    import jax
+
+    names = []
+
+    class Collect(logging.Handler):
+        def emit(self, record):
+            message = record.getMessage()
+            if message.startswith("Finished XLA compilation of "):
+                names.append(message.split()[4])
+
+    handler = Collect()
+    logger = logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            fn()
+    finally:
+        logger.removeHandler(handler)
+    return names
+
+
+@pytest.mark.parametrize("setup", [lambda: brio_wu(150.0), lambda: field_loop(resolution=24),
+                                   lambda: linear_wave("fast", resolution=40)],
+                         ids=["brio-wu", "field-loop", "linear-wave"])
+def test_setup_compiles_only_its_programs(setup):
+    """A problem setup compiles its density pass (one per neighbour capacity tried), the
+    thermodynamics and, for a lattice's density factor, one kernel sum, and no eager
+    operation on the way: host values are built in numpy and moved with device_put (each
+    eager jax.numpy operation compiled a program of its own, 10-60 ms in a fresh process; a
+    dozen of them were ~0.3 s of a first setup). The sizes are used by no other test, so
+    nothing comes from the session's in-memory caches."""
+    names = _compiled_programs(setup)
+    passes = [n for n in names if "density" in n]
+    assert passes, names
+    rest = [n for n in names if n not in passes and n != "jit(_value_on_host)"]
+    assert rest == ["jit(_thermodynamics)"], names

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import equinox as eqx
-import jax.numpy as jnp
 import numpy as np
 
 from .._config import Config
+from .._host import to_device
 from .._state import Box
 from ..switches import Constant, MorrisMonaghan
 from ._registry import register_problem
@@ -74,6 +74,6 @@ def brio_wu(
 
 def _start_conductivity_at_minimum(particles, config):
     """alpha_u = alpha_min at t = 0 (ndspmhd starts the conductivity switch from 0)."""
-    a = jnp.asarray(np.full(particles.alpha_u.shape, float(config.conductivity.alpha_min),
-                            np.asarray(particles.alpha_u).dtype))
+    a = to_device(np.full(particles.alpha_u.shape, float(config.conductivity.alpha_min),
+                          np.asarray(particles.alpha_u).dtype))
     return eqx.tree_at(lambda p: p.alpha_u, particles, a)

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 
-import jax
 import numpy as np
 
 from .._config import Config
@@ -162,7 +161,7 @@ def linear_wave(
     s0 = x0 @ khat
     s_new = _phase_of_mass(s0, rho0, amplitude * R["rho"])
     x = x0 + (s_new - s0)[:, None] * khat[None, :]
-    x = np.asarray(jax.jit(Box.wrap)(box, x))  # (one compile; eagerly, one per operation)
+    x = np.asarray(box.wrap(x))  # (in numpy: nothing compiled)
     phase = np.sin(2 * np.pi * (x @ khat))
 
     def along(q0, key):
