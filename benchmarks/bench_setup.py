@@ -50,7 +50,9 @@ def setup_time(problem: str, cache_dir: str) -> dict:
     raise RuntimeError(f"{problem}: setup failed: {proc.stderr.strip()[-400:]}")
 
 
-def main(argv=None) -> None:
+def main(argv=None) -> list[dict]:
+    """Prints the table; returns one dict per problem: problem, first, again (the fastest
+    process of each kind, as `setup_time` gives it)."""
     sys.path.insert(0, str(ROOT))
     from jspmhd.problems import PROBLEMS  # noqa: E402  (registry only: no backend started)
 
@@ -60,6 +62,7 @@ def main(argv=None) -> None:
                         help="processes of each kind; the minimum is printed")
     args = parser.parse_args(argv)
     print(f"{'problem':<15}{'N':>8}  {'first (trace lower compile)':>34}  {'again (cache)':>18}")
+    rows = []
     for problem in args.problems:
         first, again = [], []
         for _ in range(args.repeat):
@@ -71,6 +74,8 @@ def main(argv=None) -> None:
         print(f"{problem:<15}{f['particles']:>8}  {f['wall']:6.2f} s ({f['trace']:.2f} "
               f"{f['lower']:.2f} {f['compile']:.2f}){'':>12}  {a['wall']:6.2f} s "
               f"({a['cache']:.2f})", flush=True)
+        rows.append(dict(problem=problem, first=f, again=a))
+    return rows
 
 
 if __name__ == "__main__":

@@ -47,6 +47,16 @@ def test_side_by_side_runs_at_toy_size(capsys):
             assert abs(parts - t["wall"]) <= 0.03, table
 
 
+def test_bench_setup_runs_at_toy_size(capsys):
+    (row,) = _load("bench_setup").main(["shock-tube"])
+    assert "shock-tube" in capsys.readouterr().out
+    first, again = row["first"], row["again"]
+    assert first["particles"] == again["particles"] > 0
+    # the first process compiles the setup's programs, the second loads them
+    assert first["compile"] > 0.05 and again["compile"] < 0.2 * first["compile"]
+    assert again["cache"] > 0
+
+
 def test_side_by_side_summary_is_the_median_of_same_round_ratios():
     """``--repeat``'s last line: each ratio is taken within its round (jspmhd over the
     ndspmhd run beside it), then the median and range over rounds; a round whose ndspmhd
