@@ -991,9 +991,11 @@ def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True):
         # rounded up (the counts stay exact) so that similar states share the compiled probe
         probe = NeighbourCapacity(1, _round_up(occupancy, 8), cells_per_axis, factor, 0.0,
                                   stencil_capacity=_round_up(stencil_occupancy, 8))
-        x = to_device(positions)
-        listed = build(probe, x, to_device(h, x.dtype), box)
-        return occupancy, stencil_occupancy, np.asarray(listed.count).astype(np.int64)
+        from . import _aot  # (imports this module)
+
+        args = (probe, to_device(positions), to_device(h, np.asarray(positions).dtype), box)
+        count, _ = _aot.compiled("sizing-count", _listed_count, args)
+        return occupancy, stencil_occupancy, np.asarray(count(*args)).astype(np.int64)
     order = np.argsort(cells, kind="stable")
     start = np.concatenate([[0], np.cumsum(counts)[:-1]])
     size = np.asarray(box.size, dtype=xw.dtype)
@@ -1014,6 +1016,12 @@ def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True):
         hit = (r2 < np.maximum(r2_own[a], r2_own[b])) & (a != b)
         neighbours += np.bincount(a[hit], minlength=n)
     return occupancy, stencil_occupancy, neighbours
+
+
+def _listed_count(capacity, positions, smoothing_length, box):
+    """`build`'s neighbour counts (N,) alone (its program without the compaction; kept in
+    the program store, so that a rerun's sizing loads it instead of tracing a build)."""
+    return build(capacity, positions, smoothing_length, box).count
 
 
 def listed_counts(idx, positions, smoothing_length, box: Box, factor: float):
