@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -84,7 +83,7 @@ _SETUP_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
 _UNOPTIMISED_TESTS = 2**24
 
 
-def _density_pass_fn(capacity, x, m, h, config: Config):
+def _density_pass_fn(capacity, x, m, h, config: Config, fields=None):
     nl = _nb.build(capacity, x, h, config.box)
     idx = nl.dense()
     _, _, dens = density_on_list(x, m, idx, h, config, skin=capacity.skin)
@@ -93,15 +92,18 @@ def _density_pass_fn(capacity, x, m, h, config: Config):
     factor = capacity.support * (1.0 + _nb.DEFAULT_SKIN)
     counts = _nb.listed_counts(idx, x, dens.h, config.box, factor)
     covered = jnp.all(factor * dens.h * (1.0 + 1e-9) <= capacity.radius_factor * h)
-    return dens, nl.overflow, unconverged(config, dens.info, nl.overflow), counts, covered
+    thermo = None if fields is None else _thermodynamics(config, dens.rho, **fields)
+    return dens, nl.overflow, unconverged(config, dens.info, nl.overflow), counts, covered, thermo
 
 
-def _density_pass(capacity, x, m, h, config: Config):
+def _density_pass(capacity, x, m, h, config: Config, fields=None):
     """Neighbour list and h solve for ``capacity`` (compiled once per capacity and shapes;
     with ``_SETUP_COMPILER_OPTIONS`` up to ``_UNOPTIMISED_TESTS`` distance tests). Returns
     (DensityResult, overflow, unconverged, the neighbour counts (N,) at the run's search
-    radii (support (1 + DEFAULT_SKIN) h), whether this list holds all of them)."""
-    args = (capacity, x, m, h, config)
+    radii (support (1 + DEFAULT_SKIN) h), whether this list holds all of them, and
+    `_thermodynamics` at the solved density for ``fields`` (dict of its u, P, v, B), or
+    None without them: in the same program, one compile less per setup)."""
+    args = (capacity, x, m, h, config, fields)
     small = x.shape[0] * capacity.candidates() <= _UNOPTIMISED_TESTS
     fn, _ = _aot.compiled("setup-density", _density_pass_fn, args,
                           _SETUP_COMPILER_OPTIONS if small else None)
@@ -116,6 +118,13 @@ def solve_density(x, m, h, config: Config, headroom: Headroom = DEFAULT_HEADROOM
     Returns: (h, rho, omega, capacity) with the neighbour capacity sized for the result,
     with ``headroom``.
     """
+    h, rho, omega, capacity, _ = _solve_density(x, m, h, config, headroom)
+    return h, rho, omega, capacity
+
+
+def _solve_density(x, m, h, config: Config, headroom: Headroom, fields=None):
+    """`solve_density`, and `_thermodynamics` of ``fields`` at the solved density (None
+    without them)."""
     x, m, h = np.asarray(x), np.asarray(m), np.asarray(h)
     kernel, box = config.kernel, config.box
     cfg = config.replace(neighbours=None)
@@ -130,7 +139,8 @@ def solve_density(x, m, h, config: Config, headroom: Headroom = DEFAULT_HEADROOM
         # a wide skin: h may double in one pass (a first guess far from the solution
         # converges in one or two passes instead of creeping up by the run's skin)
         capacity = _nb.size(x, h, box, support=kernel.support, skin=skin, quantile=None)
-        dens, overflow, failed, counts, covered = _density_pass(capacity, x, m, h, cfg)
+        dens, overflow, failed, counts, covered, thermo = _density_pass(capacity, x, m, h, cfg,
+                                                                        fields)
         h = np.asarray(dens.h)
         info = np.asarray(dens.info)
         if info[2] == 0.0 and not bool(overflow):
@@ -148,7 +158,7 @@ def solve_density(x, m, h, config: Config, headroom: Headroom = DEFAULT_HEADROOM
                         occupancy_multiplier=headroom.occupancy, tail_multiplier=headroom.tail,
                         skin=headroom.skin, wide_fraction=headroom.wide,
                         neighbour_counts=np.asarray(counts) if bool(covered) else None)
-    return dens.h, dens.rho, dens.omega, capacity
+    return dens.h, dens.rho, dens.omega, capacity, thermo
 
 
 def make_particles(
@@ -193,7 +203,6 @@ def make_particles(
         h = float(config.hfact) * (m / mean_rho) ** (1.0 / ndim)
     if (u is None) == (P is None):
         raise ValueError("make_particles: give exactly one of u and P")
-    h, rho, _, capacity = solve_density(x, m, np.asarray(h, float), config, headroom)
     u = None if u is None else np.broadcast_to(np.asarray(u, dtype=float), (n,))
     P = None if P is None else np.broadcast_to(np.asarray(P, dtype=float), (n,))
     fixed = np.zeros((n,), bool) if fixed is None else np.asarray(fixed, bool)
@@ -201,18 +210,21 @@ def make_particles(
     arrays = {k: to_device(np.ascontiguousarray(a))
               for k, a in dict(x=x, v=v, m=m, B=B, u=u, P=P, fixed=fixed).items()
               if a is not None}
-    arrays.update(_thermodynamics(config, rho, arrays.pop("u", None), arrays.pop("P", None),
-                                  arrays["v"], arrays.pop("B")))
+    fields = dict(u=arrays.pop("u", None), P=arrays.pop("P", None), v=arrays["v"],
+                  B=arrays.pop("B"))
+    # the thermodynamics at the solved density come from the density pass's program
+    h, rho, _, capacity, thermo = _solve_density(x, m, np.asarray(h, float), config,
+                                                 headroom, fields)
+    arrays.update(thermo)
     particles = Particles(**arrays, h=to_device(h), rho=to_device(rho),
                           energy_variable=config.energy_variable)
     return particles, config.replace(neighbours=capacity)
 
 
-@jax.jit
 def _thermodynamics(config: Config, rho, u, P, v, B) -> dict:
     """u (from P where u is None), the energy variable, P, B/rho and the switches' initial
-    values of N particles, in one compiled function (eagerly, each operation compiled on its
-    own: a dozen compiles, ~0.15 s of a setup)."""
+    values of N particles (traced into the setup's density pass: eagerly, each operation
+    was compiled on its own, a dozen compiles, ~0.15 s of a setup)."""
     n = rho.shape[0]
     if u is None:
         u = config.eos.internal_energy(rho, P)

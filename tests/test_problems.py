@@ -454,14 +454,13 @@ def _compiled_programs(fn):
                                    lambda: linear_wave("fast", resolution=40)],
                          ids=["brio-wu", "field-loop", "linear-wave"])
 def test_setup_compiles_only_its_programs(setup):
-    """A problem setup compiles its density pass (one per neighbour capacity tried), the
-    thermodynamics and, for a lattice's density factor, one kernel sum, and no eager
-    operation on the way: host values are built in numpy and moved with device_put (each
-    eager jax.numpy operation compiled a program of its own, 10-60 ms in a fresh process; a
-    dozen of them were ~0.3 s of a first setup). The sizes are used by no other test, so
-    nothing comes from the session's in-memory caches."""
+    """A problem setup compiles its density pass (one per neighbour capacity tried, with
+    the thermodynamics in it) and, for a lattice's density factor, one kernel sum, and no
+    eager operation on the way: host values are built in numpy and moved with device_put
+    (each eager jax.numpy operation compiled a program of its own, 10-60 ms in a fresh
+    process; a dozen of them were ~0.3 s of a first setup). The sizes are used by no other
+    test, so nothing comes from the session's in-memory caches."""
     names = _compiled_programs(setup)
     passes = [n for n in names if "density" in n]
     assert passes, names
-    rest = [n for n in names if n not in passes and n != "jit(_value_on_host)"]
-    assert rest == ["jit(_thermodynamics)"], names
+    assert [n for n in names if n not in passes and n != "jit(_value_on_host)"] == [], names
