@@ -42,7 +42,7 @@ class Box(eqx.Module):
         periodic = tuple(bool(p) for p in periodic)
         if len(periodic) != lower.shape[0]:
             raise ValueError(f"box: periodic must have {lower.shape[0]} flags, got {len(periodic)}")
-        if not isinstance(lower, jax.core.Tracer) and np.any(
+        if not is_traced(lower, upper) and np.any(
             np.asarray(upper) <= np.asarray(lower)
         ):
             raise ValueError(f"box: upper must exceed lower on every axis, got {lower} and {upper}")
