@@ -38,8 +38,6 @@ CLEANING = ("none", "hyperbolic")
 CLEANING_SPEEDS = ("local", "global")
 
 
-
-
 def _concrete(x) -> np.ndarray | None:
     if isinstance(x, jax.core.Tracer):
         return None

@@ -13,6 +13,14 @@ from ._host import is_traced, to_device, zeros
 __all__ = ["Box", "Particles", "astype"]
 
 
+def _bound(value) -> Array:
+    """A box bound as a float array (ndim,): numpy for a host value (eager jax.numpy would
+    compile each conversion), jax.numpy for a traced one."""
+    if is_traced(value):
+        return jnp.atleast_1d(jnp.asarray(value, dtype=float))
+    return to_device(np.atleast_1d(np.asarray(value, dtype=float)))
+
+
 class Box(eqx.Module):
     """Axis-aligned simulation box.
 
@@ -27,11 +35,7 @@ class Box(eqx.Module):
     periodic: tuple[bool, ...] = eqx.field(static=True)
 
     def __init__(self, lower, upper, periodic=True):
-        # (numpy for host values: eager jax.numpy would compile each conversion)
-        lower = (jnp.atleast_1d(jnp.asarray(lower, dtype=float)) if is_traced(lower)
-                 else to_device(np.atleast_1d(np.asarray(lower, dtype=float)), float))
-        upper = (jnp.atleast_1d(jnp.asarray(upper, dtype=float)) if is_traced(upper)
-                 else to_device(np.atleast_1d(np.asarray(upper, dtype=float)), float))
+        lower, upper = _bound(lower), _bound(upper)
         if lower.shape != upper.shape or lower.ndim != 1 or lower.shape[0] not in (1, 2, 3):
             raise ValueError(
                 f"box: lower and upper must have the same shape (ndim,) with ndim in 1, 2, 3; "

@@ -397,7 +397,7 @@ def _cell_widths(cells_per_axis, box: Box, xp=jnp):
 
 def _bin(cells_per_axis, xw, box: Box, xp=jnp):
     """Flat cell index (N,) int32 of wrapped positions xw (N, ndim); clamped into the grid
-    (``xp=np``: in numpy, with a `_host_box`)."""
+    (``xp=np``: in numpy, with a `_HostBox`)."""
     nc = tuple(cells_per_axis)
     w = _cell_widths(nc, box, xp)
     ci = xp.nan_to_num(xp.floor((xw - box.lower) / w))  # NaN (a broken state): cell 0
@@ -435,7 +435,7 @@ def _append(a, value):
 def _wrap(x, box: Box, xp=jnp):
     """Positions (N, ndim) wrapped into the box on periodic axes (lower + (x - lower) mod L,
     with the mod as a floor, cheaper than ``jnp.mod``); [lower, upper] up to rounding
-    (``xp=np``: in numpy, with a `_host_box`)."""
+    (``xp=np``: in numpy, with a `_HostBox`)."""
     if not any(box.periodic):
         return x
     rel = x - box.lower
@@ -948,20 +948,13 @@ class _HostBox(NamedTuple):
     periodic: tuple[bool, ...]
 
 
-def _host_box(box: Box, dtype) -> _HostBox:
-    """The box's bounds as numpy arrays of ``dtype`` (for `_wrap` / `_bin` with ``xp=np``)."""
-    lower = np.asarray(box.lower).astype(dtype)
-    return _HostBox(lower, np.asarray(box.upper).astype(dtype) - lower, box.periodic)
-
-
 def _wrap_and_bin(cells_per_axis, positions, box):
     """Wrapped positions (N, ndim) and flat cell indices (N,) in numpy, with `build`'s
-    arithmetic (host-side sizing: a compiled version cost a compile per grid, 50 ms each
-    in a fresh process)."""
-    x = np.asarray(positions)
-    hb = _host_box(box, x.dtype)
-    xw = _wrap(x, hb, np)
-    return xw, _bin(tuple(cells_per_axis), xw, hb, np)
+    arithmetic and dtypes (host-side sizing: a compiled version cost a compile per grid,
+    50 ms each in a fresh process)."""
+    host_box = _HostBox(np.asarray(box.lower), np.asarray(box.size), box.periodic)
+    xw = _wrap(np.asarray(positions), host_box, np)
+    return xw, _bin(tuple(cells_per_axis), xw, host_box, np)
 
 
 # above this many candidate pairs (particles times their stencil's occupancy) the neighbour
@@ -993,7 +986,8 @@ def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True):
                                   stencil_capacity=_round_up(stencil_occupancy, 8))
         from . import _aot  # (imports this module)
 
-        args = (probe, to_device(positions), to_device(h, np.asarray(positions).dtype), box)
+        x = to_device(positions)
+        args = (probe, x, to_device(h, x.dtype), box)
         count, _ = _aot.compiled("sizing-count", _listed_count, args)
         return occupancy, stencil_occupancy, np.asarray(count(*args)).astype(np.int64)
     order = np.argsort(cells, kind="stable")

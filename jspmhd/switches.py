@@ -68,8 +68,6 @@ class SwitchInputs(eqx.Module):
     div_v_rate: Array | None = None
 
 
-
-
 class AbstractSwitch(eqx.Module):
     """Base class. ``alpha_min``/``alpha_max`` bound the parameter; ``alpha_max = 0`` is off.
 
