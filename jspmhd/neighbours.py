@@ -71,6 +71,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from . import _prefix
 from ._host import to_device
 from ._pairs import materialise
 from ._state import Box
@@ -520,7 +521,7 @@ def _sort_by_cell(cells_per_axis, xw, box: Box):
     order = (key % n).astype(jnp.int32)
     cell_s = (key // n).astype(jnp.int32)
     count = jnp.zeros(m + 1, jnp.int32).at[cell].add(1)
-    start = jnp.cumsum(count) - count
+    start = _prefix.cumsum(count) - count
     sorted_pos = jnp.zeros(n, jnp.int32).at[order].set(iota)
     return cell, order, cell_s, count, start, sorted_pos
 
@@ -559,7 +560,7 @@ def _stencil_contents(nbr, count, start, n_slots: int, t_max: int, sentinel: int
     of particles in each row's stencil (R,), where each stencil cell begins (R, S))."""
     rows, n_sten = nbr.shape
     sten_count = count[nbr]
-    sten_end = jnp.cumsum(sten_count, axis=1)
+    sten_end = _prefix.cumsum(sten_count, axis=1)
     sten_begin = sten_end - sten_count
     n_cand = sten_end[:, -1]
     tt = jnp.arange(n_slots, dtype=jnp.int32)[None, :]
@@ -621,7 +622,7 @@ def _compact(layout, lookup, n, rows_words, rows_keys, first: int, width: int):
     holds it, and a branch-free binary search with popcounts the bit."""
     n_slots, n_words, bits = layout["n_slots"], layout["n_words"], layout["bits"]
     rows_pop = jax.lax.population_count(rows_words).astype(jnp.int32)
-    rows_incl = jnp.cumsum(rows_pop, axis=-1)
+    rows_incl = _prefix.cumsum(rows_pop, axis=-1)
     r = rows_words.shape[0]
     kk = first + jnp.arange(width, dtype=jnp.int32)[None, :]
     if n_words <= _UNROLL_WORDS:
@@ -778,12 +779,12 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         imaged_c = _image_axes(nc_c, box.periodic)
         w_rows = capacity.wide_rows
         # the wide particles in coarse-cell order (padded with N), and their coarse cells
-        wsel = jnp.nonzero(wide[order_c], size=w_rows, fill_value=n)[0].astype(jnp.int32)
+        wsel = _prefix.first_true(wide[order_c], w_rows, n)
         w_valid = wsel < n
         w_ids = jnp.where(w_valid, order_c[jnp.minimum(wsel, n - 1)], n)
         w_cell = jnp.where(w_valid, cell_cs[jnp.minimum(wsel, n - 1)], m_c)
         count_w = jnp.zeros(m_c + 1, jnp.int32).at[w_cell].add(w_valid.astype(jnp.int32))
-        start_w = jnp.cumsum(count_w) - count_w
+        start_w = _prefix.cumsum(count_w) - count_w
         cand_w, n_cand_w, _ = _stencil_contents(nbr_c, count_w, start_w, slots_w, t_wide,
                                                 w_rows)
         safe_w = jnp.minimum(w_ids, n - 1)
@@ -860,7 +861,7 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
     n_heavy = jnp.sum(heavy, dtype=jnp.int32)
     if m_tail > 0:
         # the first tail_rows particles with more than max_neighbours neighbours, in order
-        tail_ids = jnp.nonzero(heavy, size=m_tail, fill_value=n)[0].astype(jnp.int32)
+        tail_ids = _prefix.first_true(heavy, m_tail, n)
         safe = jnp.minimum(tail_ids, n - 1)
         tail_idx = main_rows(safe, k_max, k_tail)
         if two:
