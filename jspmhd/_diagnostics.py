@@ -8,7 +8,7 @@ from jaxtyping import Array
 from ._config import Config
 from ._pairs import safe_sqrt
 from ._state import Particles
-from .cleaning import cleaning_energy
+from .cleaning import cleaning_terms
 from .equations import Derivatives, derivatives, internal_energy
 
 __all__ = ["diagnostics", "diagnostics_from"]
@@ -27,24 +27,29 @@ def diagnostics_from(particles: Particles, config: Config, deriv: Derivatives) -
     m, v, rho = particles.m, particles.v, deriv.rho
     B = particles.Brho * rho[:, None]
     u = internal_energy(particles, rho)
-    ekin = 0.5 * jnp.sum(m * jnp.sum(v**2, axis=-1))
-    etherm = jnp.sum(m * u)
-    emag = 0.5 * jnp.sum(m * jnp.sum(B**2, axis=-1) / rho)
-    eclean = cleaning_energy(m, rho, particles.psi)
     x3 = jnp.pad(particles.x, ((0, 0), (0, 3 - particles.ndim)))
     Bmag = safe_sqrt(jnp.sum(B**2, axis=-1))
     err = jnp.where(Bmag > 0, deriv.h * jnp.abs(deriv.gradients.div_B)
                     / jnp.where(Bmag > 0, Bmag, 1.0), 0.0)
+    # every sum over the particles as one reduction of (N, 14) columns: XLA:CPU compiles a
+    # long sum as a tree of reduce-windows, LLVM modules of their own, once per reduction
+    # (each column is summed as it would be alone)
+    columns = jnp.concatenate([
+        jnp.stack([m * jnp.sum(v**2, axis=-1), m * u, m * jnp.sum(B**2, axis=-1) / rho,
+                   cleaning_terms(m, rho, particles.psi), err], axis=-1),
+        m[:, None] * v, m[:, None] * jnp.cross(x3, v), (m / rho)[:, None] * B], axis=-1)
+    sums = jnp.sum(columns, axis=0)
+    ekin, etherm, emag, eclean = 0.5 * sums[0], sums[1], 0.5 * sums[2], 0.5 * sums[3]
     return {
         "kinetic_energy": ekin,
         "thermal_energy": etherm,
         "magnetic_energy": emag,
         "cleaning_energy": eclean,
         "total_energy": ekin + etherm + emag + eclean,
-        "momentum": jnp.sum(m[:, None] * v, axis=0),
-        "angular_momentum": jnp.sum(m[:, None] * jnp.cross(x3, v), axis=0),
-        "B_integral": jnp.sum((m / rho)[:, None] * B, axis=0),
-        "divB_mean": jnp.mean(err),
+        "momentum": sums[5:8],
+        "angular_momentum": sums[8:11],
+        "B_integral": sums[11:14],
+        "divB_mean": sums[4] / err.shape[0],
         "divB_max": jnp.max(err),
     }
 

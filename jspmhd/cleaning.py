@@ -111,9 +111,14 @@ def psi_rate(psi_hat, c_h, div_B, div_v, h, sigma) -> tuple[Array, Array]:
     return -c_h * div_B + decay - 0.5 * psi_hat * div_v, decay
 
 
+def cleaning_terms(m, rho, psi_hat) -> Array:
+    """m_a psi_hat_a^2 / rho_a, (N,): twice each particle's share of `cleaning_energy`."""
+    return m * psi_hat**2 / rho
+
+
 def cleaning_energy(m, rho, psi_hat) -> Array:
     """E_psi = sum_a m_a psi_hat_a^2 / (2 rho_a) (scalar)."""
-    return 0.5 * jnp.sum(m * psi_hat**2 / rho)
+    return 0.5 * jnp.sum(cleaning_terms(m, rho, psi_hat))
 
 
 def cleaning_dissipation(m, rho, psi_hat, dpsidt_decay) -> Array:
