@@ -251,6 +251,20 @@ def _unless_overflowed(c: _Carry, new: _Carry, failed) -> _Carry:
     return jax.tree.map(lambda a, b: jnp.where(failed, a, b), kept, new)
 
 
+def _taken_unless_overflowed(do):
+    """``do`` (a step, ``do(carry, config)``) followed by `_unless_overflowed`: the step is
+    not taken where its list overflowed (``new.overflow`` then stays set). Inside the step's
+    conditional, so that XLA fuses each leaf's select into the kernel that computes the leaf:
+    outside it, the select of every leaf of the carry was a compiled kernel of its own (71
+    of the blast wave's chunk, 0.2-0.3 s of its compile)."""
+
+    def attempt(c, config):
+        new = do(c, config)
+        return _unless_overflowed(c, new, new.overflow)
+
+    return attempt
+
+
 def _advance_adaptive(integrator, config, carry: _Carry, t1, length: int,
                       stop_on_overflow: bool = False):
     """Up to ``length`` adaptive steps toward ``t1``; slots after reaching it are skipped.
@@ -266,6 +280,7 @@ def _advance_adaptive(integrator, config, carry: _Carry, t1, length: int,
     """
     t1 = jnp.asarray(t1, carry.t.dtype)
     do = _step_toward(integrator, t1)
+    step = _taken_unless_overflowed(do) if stop_on_overflow else do
 
     def skip(c, config):
         return c
@@ -274,10 +289,9 @@ def _advance_adaptive(integrator, config, carry: _Carry, t1, length: int,
         active = jnp.where(i < 0, c.pending, c.t < t1)
         if stop_on_overflow:
             active = active & ~c.overflow
-        new = jax.lax.cond(active, do, skip, c, config)
+        new = jax.lax.cond(active, step, skip, c, config)
         if stop_on_overflow:
             failed = active & new.overflow
-            new = _unless_overflowed(c, new, failed)
             active = active & ~failed
         return new, (new.row, active)
 
@@ -305,17 +319,16 @@ def _advance_until(integrator, config, carry: _Carry, t1, length: int):
         c, slot, _, _ = state
         return (slot <= length) & active(c)
 
-    do = _step_toward(integrator, t1)
+    # a step whose list overflowed is not taken (see `_advance_adaptive`)
+    step = _taken_unless_overflowed(_step_toward(integrator, t1))
 
     def body(state):
         c, slot, rows, valid = state
         # (the step inside a conditional, as in the scan: the same program, bitwise the same
         # results, and 10% faster than the step inlined in the loop body, which XLA fuses
         # differently)
-        new = jax.lax.cond(active(c), do, lambda c, config: c, c, config)
-        # a step whose list overflowed is not taken (see `_advance_adaptive`)
+        new = jax.lax.cond(active(c), step, lambda c, config: c, c, config)
         failed = new.overflow
-        new = _unless_overflowed(c, new, failed)
         rows = jax.tree.map(lambda r, v: r.at[slot].set(v), rows, new.row)
         return new, slot + 1, rows, valid.at[slot].set(~failed)
 
