@@ -60,20 +60,24 @@ def cumsum(x, axis: int = -1):
 
 def first_true(mask, size: int, fill_value: int):
     """Indices of the first ``size`` True entries of a 1D mask, ascending, padded with
-    ``fill_value`` (``jnp.nonzero(mask, size=size, fill_value=fill_value)[0]`` as int32).
+    ``fill_value`` (``jnp.nonzero(mask, size=size, fill_value=fill_value)[0]`` as int32),
+    and the number of True entries (which may exceed ``size``).
 
     Args:
         mask: (N,) bool.
         size: the number of indices returned (static).
         fill_value: the index of the padding.
 
-    Returns: (size,) int32.
+    Returns: ((size,) int32 indices, int32 scalar count).
     """
     mask = jnp.asarray(mask, bool)
     if mask.ndim != 1:
         raise ValueError(f"first_true: mask must be 1D, got shape {mask.shape}")
     n = mask.shape[0]
-    rank = cumsum(mask.astype(jnp.int32)) - 1  # of each True entry among the True ones
+    if n == 0:
+        return jnp.full((size,), fill_value, jnp.int32), jnp.zeros((), jnp.int32)
+    running = cumsum(mask.astype(jnp.int32))
+    rank = running - 1  # of each True entry among the True ones
     out = jnp.full((size,), fill_value, jnp.int32)
-    return out.at[jnp.where(mask, rank, size)].set(jnp.arange(n, dtype=jnp.int32),
-                                                    mode="drop", unique_indices=False)
+    out = out.at[jnp.where(mask, rank, size)].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
+    return out, running[-1]

@@ -779,7 +779,7 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         imaged_c = _image_axes(nc_c, box.periodic)
         w_rows = capacity.wide_rows
         # the wide particles in coarse-cell order (padded with N), and their coarse cells
-        wsel = _prefix.first_true(wide[order_c], w_rows, n)
+        wsel, n_wide = _prefix.first_true(wide[order_c], w_rows, n)
         w_valid = wsel < n
         w_ids = jnp.where(w_valid, order_c[jnp.minimum(wsel, n - 1)], n)
         w_cell = jnp.where(w_valid, cell_cs[jnp.minimum(wsel, n - 1)], m_c)
@@ -851,17 +851,16 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         w_slot = jnp.full((n + 1,), w_rows, jnp.int32).at[w_ids].set(
             jnp.arange(w_rows, dtype=jnp.int32))[:n]
         extra = dict(
-            max_wide_rows=jnp.sum(wide, dtype=jnp.int32),
+            max_wide_rows=n_wide,
             max_wide_candidates=jnp.max(n_cand_w),
             max_coarse_candidates=jnp.max(jnp.where(w_valid, n_cand_c[w_cell], 0)),
         )
 
     m_tail, k_tail = capacity.tail_rows, capacity.tail_neighbours
     heavy = total > k_max
-    n_heavy = jnp.sum(heavy, dtype=jnp.int32)
     if m_tail > 0:
         # the first tail_rows particles with more than max_neighbours neighbours, in order
-        tail_ids = _prefix.first_true(heavy, m_tail, n)
+        tail_ids, n_heavy = _prefix.first_true(heavy, m_tail, n)
         safe = jnp.minimum(tail_ids, n - 1)
         tail_idx = main_rows(safe, k_max, k_tail)
         if two:
@@ -873,6 +872,7 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
     else:
         tail_ids = jnp.zeros((0,), jnp.int32)
         tail_idx = jnp.zeros((0, 0), jnp.int32)
+        n_heavy = jnp.sum(heavy, dtype=jnp.int32)
 
     max_candidates = jnp.max(n_cand)
     max_count = jnp.max(total)

@@ -35,13 +35,14 @@ def test_cumsum_rejects_floats_and_scalars():
 
 @pytest.mark.parametrize("n, fraction, size", [
     (1, 1.0, 1), (10, 0.5, 3), (10, 0.5, 10), (1000, 0.02, 64), (10000, 0.05, 632),
-    (10000, 0.0, 16), (10000, 1.0, 600)])
+    (10000, 0.0, 16), (10000, 1.0, 600), (0, 0.0, 4)])
 def test_first_true_equals_jnp_nonzero(n, fraction, size):
     mask = jnp.asarray(np.random.default_rng(n + size).random(n) < fraction)
-    out = jax.jit(lambda m: _prefix.first_true(m, size, n))(mask)
+    out, count = jax.jit(lambda m: _prefix.first_true(m, size, n))(mask)
     expected = jnp.nonzero(mask, size=size, fill_value=n)[0].astype(jnp.int32)
-    assert out.dtype == jnp.int32
+    assert out.dtype == jnp.int32 and count.dtype == jnp.int32
     np.testing.assert_array_equal(np.asarray(out), np.asarray(expected))
+    assert int(count) == int(np.sum(np.asarray(mask)))
 
 
 def test_first_true_rejects_a_2d_mask():
