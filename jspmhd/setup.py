@@ -78,7 +78,11 @@ _FIRST_SKIN = {1: 0.5, 2: 0.3, 3: 0.2}
 # a setup's density pass runs once or twice: where its distance tests are few, it is
 # compiled without LLVM's optimisations: it compiles 2.7x faster (Orszag-Tang 128^2: 0.94 ->
 # 0.35 s) and runs 2.2x slower (45 -> 100 ms), ~0.5 s less per problem setup; a large pass
-# (blast-wave-3d: 110592 particles) is compiled as usual (unoptimised it ran 9 s longer)
+# (blast-wave-3d: 110592 particles) is compiled as usual (unoptimised it ran 9 s longer).
+# Compile + run of the rotor's pass at levels 0 / 3: 17.3 M tests 0.87 / 1.13 s, 25.0 M
+# 1.16 / 1.19 s, 34.9 M 1.37 / 1.16 s. Cold, the levels break even near 25 M tests, but a
+# rerun loads either program from the cache and then the unoptimised one costs its slower
+# run (the rotor's setup: 1.62 s cold and 0.92 s again at 25 M, 2.09 / 0.65 s at 2^24)
 _SETUP_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
 _UNOPTIMISED_TESTS = 2**24
 
