@@ -37,9 +37,12 @@ def fast_speed_along(c: Array, B: Array, rho: Array, rhat: Array) -> Array:
     Args: c, rho (N, 1) or (N, K); B (3, N, 1) or (3, N, K); rhat (ndim, N, K).
     Returns: c_f, (N, K).
     """
-    vA2 = dot(B, B) / rho
+    # one division, shared: with rho (N, 1) a row's, not one per pair slot; the pair passes
+    # spent more on these divisions than on the two square roots
+    inv_rho = 1.0 / rho
+    vA2 = dot(B, B) * inv_rho
     s = c**2 + vA2
-    bn2 = dot(B, rhat, rhat.shape[0]) ** 2 / rho
+    bn2 = dot(B, rhat, rhat.shape[0]) ** 2 * inv_rho
     disc = s**2 - 4.0 * c**2 * bn2
     return safe_sqrt(0.5 * (s + safe_sqrt(disc)))
 
