@@ -1,9 +1,9 @@
 """Integer prefix sums and stream compaction that compile into a few small kernels.
 
 ``jnp.cumsum`` lowers to a reduce-window. XLA:CPU compiles every reduce-window as an LLVM
-module of its own (5-30 ms each) and rewrites one along an axis longer than 16 into a tree of
-several; ``jnp.nonzero(..., size=k)`` is a cumsum and more. The neighbour build had about
-twenty of them per grid, a fifth of its compile time. Here a prefix sum along an axis of at
+module of its own (5-30 ms each) and rewrites a long one into a tree of several;
+``jnp.nonzero(..., size=k)`` is a cumsum and more. The neighbour build had about twenty of
+them per grid, a fifth of its compile time. Here a prefix sum along an axis of at
 most `BLOCK` entries is a product with an upper-triangular matrix of ones (exact in integers:
 the same numbers, bitwise), and a longer axis is cut into blocks of `BLOCK`, whose totals are
 summed the same way.
