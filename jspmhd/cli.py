@@ -96,7 +96,9 @@ def _build_parser() -> _Parser:
     r.add_argument("--t-end", type=float, default=None, help="end time (problem default)")
     r.add_argument("--output-every", type=float, default=None,
                    help="snapshot interval (default t_end/10)")
-    r.add_argument("--out", default=None, help="HDF5 output file (default PROBLEM.h5)")
+    # (--output too: argparse would otherwise read it as an abbreviation of --output-every)
+    r.add_argument("--out", "--output", dest="out", default=None,
+                   help="HDF5 output file (default PROBLEM.h5)")
     r.add_argument("--restart", default=None, metavar="FILE.h5",
                    help="continue the run in FILE.h5 from its last snapshot")
     r.add_argument("--set", action="append", default=[], metavar="key=value",
@@ -121,7 +123,8 @@ def _build_parser() -> _Parser:
     pl.add_argument("file")
     pl.add_argument("--snapshot", type=int, default=-1, help="snapshot index (default last)")
     pl.add_argument("--field", default=None, help="field to plot (default rho)")
-    pl.add_argument("--out", default=None, help="PNG file (default FILE.png)")
+    pl.add_argument("--out", "--output", dest="out", default=None,
+                    help="PNG file (default FILE.png)")
     pl.add_argument("--nx", type=int, default=256, help="map resolution (2D)")
     pl.add_argument("--diagnostics", action="store_true",
                     help="plot the diagnostics time series (energies, div B) instead")

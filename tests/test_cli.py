@@ -57,6 +57,17 @@ def test_bad_arguments_exit_2_with_one_line(capsys, argv, words):
     _fails(capsys, argv, *words)
 
 
+@pytest.mark.parametrize("argv", [["run", "shock-tube", "--output", "x.h5"],
+                                  ["run", "shock-tube", "--out", "x.h5"],
+                                  ["plot", "run.h5", "--output", "x.h5"]])
+def test_output_names_the_file(argv):
+    """``--output`` is ``--out``, not an abbreviation of ``--output-every`` (which made
+    ``--output x.h5`` fail with a float conversion error)."""
+    from jspmhd.cli import _build_parser
+
+    assert _build_parser().parse_args(argv).out == "x.h5"
+
+
 def test_unreadable_file(capsys, tmp_path):
     bad = tmp_path / "bad.h5"
     bad.write_text("garbage")
