@@ -587,7 +587,8 @@ def _hit_words(layout, box: Box, tables, own_x, own_r, own_t, own_cells, imaged)
     chunk, bits = layout["chunk"], layout["bits"]
     rows = own_r.shape[0]
     wd = _word_dtype()
-    shifts = jnp.left_shift(wd(1), jnp.arange(chunk, dtype=wd))
+    # chunks (<= 32 bits) packed in 32-bit lanes, twice as many per vector as 64-bit ones
+    shifts = jnp.left_shift(jnp.uint32(1), jnp.arange(chunk, dtype=jnp.uint32))
     per_word = bits // chunk
     out = []
     for i, ((tab_x, tab_r), cells) in enumerate(zip(tables, own_cells)):
@@ -604,8 +605,8 @@ def _hit_words(layout, box: Box, tables, own_x, own_r, own_t, own_cells, imaged)
             hit = hit & (jnp.arange(n_slots, dtype=jnp.int32)[None, :] != own_t[:, None])
         # pack into words: chunks of <= 32 bits, then per_word chunks per word
         hit = hit.reshape(rows, n_slots // chunk, chunk)
-        pieces = jnp.sum(jnp.where(hit, shifts, wd(0)), axis=-1, dtype=wd)
-        pieces = pieces.reshape(rows, n_slots // bits, per_word)
+        pieces = jnp.sum(jnp.where(hit, shifts, jnp.uint32(0)), axis=-1, dtype=jnp.uint32)
+        pieces = pieces.reshape(rows, n_slots // bits, per_word).astype(wd)
         words = pieces[..., 0]
         for q in range(1, per_word):
             words = words | (pieces[..., q] << wd(q * chunk))
