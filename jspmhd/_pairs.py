@@ -119,8 +119,11 @@ def block_pairs(x_a: Array, x: Array, idx: Array, box: Box) -> Pairs:
     for axis in range(ndim):
         d = x_a[:, axis][:, None] - gather(x[:, axis], idx)
         if box.periodic[axis]:
+            # (a product with 1/L, not a division per pair: the rounding can differ only
+            # where d/L is within an ulp of a half-integer, half a box apart, never a pair
+            # of neighbours, so the separations are bitwise those of d / L)
             L = box.size[axis]
-            d = d - L * jnp.round(d / L)
+            d = d - L * jnp.round(d * (1.0 / L))
         comps.append(jnp.where(mask, d, 0.0))
     dx = jnp.stack(comps)
     r = safe_sqrt(dot(dx, dx))
