@@ -244,23 +244,17 @@ def _step_toward(integrator, t1):
     return do
 
 
-def _unless_overflowed(c: _Carry, new: _Carry, failed) -> _Carry:
-    """``new``, or where ``failed`` (its list overflowed) ``c`` with ``new``'s overflow flag
-    and list statistics: the step is not taken, and the host re-sizes from them."""
-    kept = dataclasses.replace(c, overflow=new.overflow, nb_stats=new.nb_stats)
-    return jax.tree.map(lambda a, b: jnp.where(failed, a, b), kept, new)
-
-
 def _taken_unless_overflowed(do):
-    """``do`` (a step, ``do(carry, config)``) followed by `_unless_overflowed`: the step is
-    not taken where its list overflowed (``new.overflow`` then stays set). Inside the step's
-    conditional, so that XLA fuses each leaf's select into the kernel that computes the leaf:
-    outside it, the select of every leaf of the carry was a compiled kernel of its own (71
-    of the blast wave's chunk, 0.2-0.3 s of its compile)."""
+    """``do`` (a step, ``do(carry, config)``), not taken where its list overflowed: then the
+    carry as it was, with the new overflow flag and list statistics, from which the host
+    re-sizes. Inside the step's conditional, so that XLA fuses each leaf's select into the
+    kernel that computes the leaf: outside it, the select of every leaf of the carry was a
+    compiled kernel of its own (71 of the blast wave's chunk, 0.2-0.3 s of its compile)."""
 
     def attempt(c, config):
         new = do(c, config)
-        return _unless_overflowed(c, new, new.overflow)
+        kept = dataclasses.replace(c, overflow=new.overflow, nb_stats=new.nb_stats)
+        return jax.tree.map(lambda a, b: jnp.where(new.overflow, a, b), kept, new)
 
     return attempt
 
