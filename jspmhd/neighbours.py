@@ -34,11 +34,21 @@ Algorithm of `build` (pure, jit-able, vmappable, all shapes fixed by the
    the words' popcounts gives, for every slot, the word that holds it, and a branch-free
    binary search with popcounts gives the bit, i.e. the candidate.
 
+Where the occupancies spread (a dense disc on the grid of its sparse surroundings), the
+ordinary rows test the first ``stencil_capacity`` candidates, sized for the typical
+stencil, and the particles of "crowded" cells get rows of their own against their whole
+stencil (``crowded_rows``, with tables of the crowded cells alone): the same candidates in
+the same order, so the same rows as one width for all (the rotor: 9 instead of 17 million
+distance tests, a build 4x faster). Where a few particles have large h instead, two grids
+(``coarse_cells_per_axis``) keep them out of the fine cells.
+
 Capacities (`NeighbourCapacity`) are sized on the host by `allocate` and grown by
 `reallocate` after an overflow. ``overflow`` is True when the list is not to be trusted:
 
 * a cell held more than ``cell_capacity`` particles,
-* a cell's 3^ndim stencil held more than ``stencil_capacity`` particles (candidates),
+* a cell's 3^ndim stencil held more than ``stencil_capacity`` particles (candidates;
+  ``crowded_candidates`` with crowded rows, where more than ``crowded_rows`` particles or
+  ``crowded_cells`` occupied cells in stencils above ``stencil_capacity`` overflow too),
 * a particle had more than ``max_neighbours`` neighbours (its row then holds only some of
   them; ``count`` still reports the true number),
 * the current search radius ``support * (1 + skin) * max(h)`` is not smaller than the cell
@@ -156,6 +166,14 @@ class NeighbourCapacity(eqx.Module):
         wide_candidates: (two grids) the most wide particles in one coarse cell's stencil.
         coarse_candidates: (two grids) the most particles in one coarse cell's stencil
             (the candidates of a wide particle's row).
+        crowded_rows: (one grid) the most particles in "crowded" cells, whose stencil holds
+            more than ``stencil_capacity`` candidates (0, the default: none may). Their rows
+            are searched against up to ``crowded_candidates`` candidates on their own, so
+            that ``stencil_capacity`` can follow the typical stencil and a dense region (the
+            rotor's disc, 10x denser than its surroundings) does not make every particle
+            test the candidates of its cells.
+        crowded_candidates: (crowded rows) the most particles in one crowded cell's stencil.
+        crowded_cells: (crowded rows) the most crowded cells that hold particles.
     """
 
     max_neighbours: int = eqx.field(static=True)
@@ -170,11 +188,15 @@ class NeighbourCapacity(eqx.Module):
     wide_rows: int = eqx.field(static=True)
     wide_candidates: int = eqx.field(static=True)
     coarse_candidates: int = eqx.field(static=True)
+    crowded_rows: int = eqx.field(static=True)
+    crowded_candidates: int = eqx.field(static=True)
+    crowded_cells: int = eqx.field(static=True)
 
     def __init__(self, max_neighbours, cell_capacity, cells_per_axis, support, skin=DEFAULT_SKIN,
                  stencil_capacity=None, tail_rows=0, tail_neighbours=0,
                  coarse_cells_per_axis=None, wide_rows=0, wide_candidates=0,
-                 coarse_candidates=0):
+                 coarse_candidates=0, crowded_rows=0, crowded_candidates=0,
+                 crowded_cells=0):
         self.max_neighbours = int(max_neighbours)
         self.cell_capacity = int(cell_capacity)
         self.cells_per_axis = tuple(int(c) for c in cells_per_axis)
@@ -188,6 +210,20 @@ class NeighbourCapacity(eqx.Module):
         self.wide_rows = int(wide_rows)
         self.wide_candidates = int(wide_candidates)
         self.coarse_candidates = int(coarse_candidates)
+        self.crowded_rows = int(crowded_rows)
+        self.crowded_candidates = int(crowded_candidates) if self.crowded_rows > 0 else 0
+        self.crowded_cells = int(crowded_cells) if self.crowded_rows > 0 else 0
+        if self.crowded_rows < 0 or (self.crowded_rows > 0 and (
+                self.stencil_capacity is None or self.coarse_cells_per_axis is not None
+                or self.crowded_candidates <= self.stencil_capacity
+                or self.crowded_cells < 1)):
+            raise ValueError(
+                f"NeighbourCapacity: crowded_rows must be >= 0; where > 0 the list has one "
+                f"grid, a stencil_capacity, crowded_candidates > stencil_capacity and "
+                f"crowded_cells >= 1, got crowded_rows {self.crowded_rows}, stencil_capacity "
+                f"{self.stencil_capacity}, crowded_candidates {self.crowded_candidates}, "
+                f"crowded_cells {self.crowded_cells}, coarse grid "
+                f"{self.coarse_cells_per_axis}")
         if self.coarse_cells_per_axis is not None and (
                 len(self.coarse_cells_per_axis) != len(self.cells_per_axis)
                 or min(self.coarse_cells_per_axis) < 1 or self.wide_rows < 1
@@ -226,6 +262,11 @@ class NeighbourCapacity(eqx.Module):
         return self.coarse_cells_per_axis is not None
 
     @property
+    def crowded(self) -> bool:
+        """True if the list has rows for crowded cells (``crowded_rows``)."""
+        return self.crowded_rows > 0
+
+    @property
     def total_neighbours(self) -> int:
         """The most neighbours one particle may have: max_neighbours (+ tail_neighbours)."""
         return self.max_neighbours + self.tail_neighbours
@@ -250,13 +291,32 @@ class NeighbourCapacity(eqx.Module):
             limits["stencil_capacity"] = n
         if self.two_grids:
             limits.update(wide_rows=n, wide_candidates=n, coarse_candidates=n)
-        return self.replace(**{k: min(getattr(self, k), v) for k, v in limits.items()})
+        if self.crowded:
+            limits.update(crowded_rows=n, crowded_candidates=n,
+                          crowded_cells=int(np.prod(self.cells_per_axis)))
+        changes = {k: min(getattr(self, k), v) for k, v in limits.items()}
+        if self.crowded and changes["crowded_candidates"] <= changes["stencil_capacity"]:
+            # (capped at n, the crowded rows would hold no more than the others: one width)
+            changes.update(crowded_rows=0, crowded_candidates=0, crowded_cells=0)
+        return self.replace(**changes)
 
     def candidates(self) -> int:
-        """Candidate slots per particle: ``stencil_capacity``, capped at (stencil cells) *
-        ``cell_capacity``."""
+        """Candidate slots of an ordinary row: ``stencil_capacity``, capped at (stencil
+        cells) * ``cell_capacity``."""
         full = self.stencil_cells * self.cell_capacity
         return full if self.stencil_capacity is None else min(self.stencil_capacity, full)
+
+    def most_candidates(self) -> int:
+        """The most candidates one cell's stencil may hold: ``crowded_candidates`` with
+        crowded rows (capped at (stencil cells) * ``cell_capacity``), else `candidates`."""
+        if not self.crowded:
+            return self.candidates()
+        return min(self.crowded_candidates, self.stencil_cells * self.cell_capacity)
+
+    def distance_tests(self, n: int) -> int:
+        """Distance tests of one build for ``n`` particles on the (fine) grid: ``n``
+        ordinary rows and the crowded rows (the coarse grid's tests not included)."""
+        return n * self.candidates() + self.crowded_rows * self.most_candidates()
 
 
 class NeighbourList(eqx.Module):
@@ -280,6 +340,10 @@ class NeighbourList(eqx.Module):
         max_wide_rows, max_wide_candidates, max_coarse_candidates: int32 scalars (two
             grids, else 0): the number of wide particles, the most wide particles in a
             coarse cell's stencil, the most particles in a wide particle's coarse stencil.
+        max_crowded_rows: int32 scalar (crowded rows, else 0): the number of particles in
+            crowded cells (whose stencil holds more than ``stencil_capacity`` candidates).
+        max_crowded_cells: int32 scalar (crowded rows, else 0): the number of crowded cells
+            that hold particles.
         max_h_growth: float scalar, the largest relative growth of h beyond the h the list
             was built for, in a density solve on it (0 from `build`; set by
             `jspmhd.equations`). A value at ``skin`` means the solve was stopped by the skin.
@@ -303,6 +367,8 @@ class NeighbourList(eqx.Module):
     max_wide_rows: Array
     max_wide_candidates: Array
     max_coarse_candidates: Array
+    max_crowded_rows: Array
+    max_crowded_cells: Array
     max_h_growth: Array
     max_halo_shortfall: Array
 
@@ -526,10 +592,11 @@ def _sort_by_cell(cells_per_axis, xw, box: Box):
     return cell, order, cell_s, count, start, sorted_pos
 
 
-def _candidate_coordinates(coords, cand, cells_per_axis, box: Box):
+def _candidate_coordinates(coords, cand, cells_per_axis, box: Box, row_cells=None):
     """Per axis, the (M + 1, slots) table ``coords[d][cand]`` of the candidates' wrapped
-    coordinates (row r: the stencil of cell r), on the `_image_axes` moved to the periodic
-    image nearest to the centre of the row's cell: x + k L, k in {-1, 0, 1}.
+    coordinates (row r: the stencil of cell r; with ``row_cells`` (R,), of cell
+    ``row_cells[r]``), on the `_image_axes` moved to the periodic image nearest to the
+    centre of the row's cell: x + k L, k in {-1, 0, 1}.
 
     For a pair within the search radius (less than a cell width w, and L >= 3 w) that image
     is the one nearest to the row's particle too (within 1.5 w of the centre; the other
@@ -537,7 +604,8 @@ def _candidate_coordinates(coords, cand, cells_per_axis, box: Box):
     `_image_separation`."""
     nc = tuple(cells_per_axis)
     strides = _strides(nc)
-    rows = jnp.arange(int(np.prod(nc)) + 1, dtype=jnp.int32)  # the last: the empty cell
+    rows = (jnp.arange(int(np.prod(nc)) + 1, dtype=jnp.int32)  # the last: the empty cell
+            if row_cells is None else row_cells)
     widths = _cell_widths(nc, box)
     out = []
     for d, on in enumerate(_image_axes(nc, box.periodic)):
@@ -857,6 +925,52 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
             max_coarse_candidates=jnp.max(jnp.where(w_valid, n_cand_c[w_cell], 0)),
         )
 
+    n_crowded = n_crowded_cells = jnp.zeros((), jnp.int32)
+    crowded = capacity.crowded
+    if crowded:
+        # 6. the crowded rows (one grid): the particles of cells whose stencil holds more
+        #    than t_max candidates (their ordinary rows above saw only the first t_max),
+        #    searched against their whole stencil on their own, in sorted order; the same
+        #    candidates in the same order, hence the rows of a list t_c wide. The tables of
+        #    the whole stencils are made for the crowded cells alone (and an empty one)
+        t_c, c_rows, c_cells = (capacity.most_candidates(), capacity.crowded_rows,
+                                capacity.crowded_cells)
+        lay_cr = _layout(t_c)
+        crowded_cell = n_cand > t_max  # (M + 1,)
+        sel_cells, n_crowded_cells = _prefix.first_true(crowded_cell[:m] & (count[:m] > 0),
+                                                        c_cells, m + 1)
+        table_cells = _append(jnp.minimum(sel_cells, m), m)  # (c_cells + 1,), padded: empty
+        c_cand, _, _ = _stencil_contents(nbr[table_cells], count, start, lay_cr["n_slots"],
+                                         t_c, n)
+        c_tables, c_cand_id = materialise(
+            ([(_candidate_coordinates(xs, c_cand, capacity.cells_per_axis, box, table_cells),
+               rs[c_cand])], ids[c_cand]), c_cand[0, 0] >= 0)
+        # the table row of each cell: its rank among the crowded cells (else the empty row)
+        table_row = jnp.full((m + 1,), c_cells, jnp.int32).at[sel_cells].set(
+            jnp.arange(c_cells, dtype=jnp.int32), mode="drop")
+        csel, n_crowded = _prefix.first_true(crowded_cell[cell_s], c_rows, n)
+        c_valid = csel < n
+        safe_c = jnp.minimum(csel, n - 1)
+        c_cell = table_row[jnp.where(c_valid, cell_s[safe_c], m)]
+        c_words = _in_row_blocks(
+            lambda ox, orr, ot, oc: _hit_words(lay_cr, box, c_tables, ox, orr, ot, oc,
+                                               [imaged]),
+            ([jnp.where(c_valid, xs[d][safe_c], jnp.inf) for d in range(ndim)],
+             jnp.where(c_valid, rs[safe_c], 0.0), jnp.where(c_valid, t_self[safe_c], -1),
+             [c_cell]),
+            ([jnp.inf] * ndim, 0.0, -1, [c_cells]),
+            -(-c_rows * lay_cr["n_slots"] // _MAX_TEST_ENTRIES))
+        lookup_cr = _table_lookup(c_cand_id, lay_cr["n_slots"])
+        c_total = jnp.sum(jax.lax.population_count(c_words).astype(jnp.int32), axis=-1,
+                          dtype=jnp.int32)
+        c_idx = _compact_rows(lay_cr, lookup_cr, n, c_words, (c_cell,), 0, k_max)
+        c_row = jnp.arange(c_rows, dtype=jnp.int32)
+        # the crowded rows replace the (partial) ordinary rows of the same particles
+        c_ids = jnp.where(c_valid, order[safe_c], n)
+        idx = idx.at[c_ids].set(c_idx, mode="drop")
+        total = total.at[c_ids].set(c_total, mode="drop")
+        c_slot = jnp.full((n + 1,), c_rows, jnp.int32).at[c_ids].set(c_row)[:n]
+
     m_tail, k_tail = capacity.tail_rows, capacity.tail_neighbours
     heavy = total > k_max
     if m_tail > 0:
@@ -869,6 +983,11 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
             w_tail = _compact_rows(lay_c, lookup_c, n, w_words[ws], (w_cell[ws],), k_max,
                                    k_tail)
             tail_idx = jnp.where((w_slot[safe] < w_rows)[:, None], w_tail, tail_idx)
+        if crowded:
+            cs = jnp.minimum(c_slot[safe], c_rows - 1)
+            c_tail = _compact_rows(lay_cr, lookup_cr, n, c_words[cs], (c_cell[cs],), k_max,
+                                   k_tail)
+            tail_idx = jnp.where((c_slot[safe] < c_rows)[:, None], c_tail, tail_idx)
         tail_idx = jnp.where((tail_ids < n)[:, None], tail_idx, n)
     else:
         tail_ids = jnp.zeros((0,), jnp.int32)
@@ -883,8 +1002,10 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         (max_count > k_max + (k_tail if m_tail > 0 else 0))
         | ((n_heavy > m_tail) if m_tail > 0 else (max_count > k_max))
         | (max_occupancy > capacity.cell_capacity)
-        | (max_candidates > t_max)
+        | (max_candidates > (t_c if crowded else t_max))
     )
+    if crowded:
+        overflow = overflow | (n_crowded > c_rows) | (n_crowded_cells > c_cells)
     if two:
         overflow = (overflow | (extra["max_wide_rows"] > w_rows)
                     | (extra["max_wide_candidates"] > t_wide)
@@ -908,6 +1029,8 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         max_wide_rows=extra.get("max_wide_rows", zero),
         max_wide_candidates=extra.get("max_wide_candidates", zero),
         max_coarse_candidates=extra.get("max_coarse_candidates", zero),
+        max_crowded_rows=n_crowded,
+        max_crowded_cells=n_crowded_cells,
         max_h_growth=jnp.zeros((), h.dtype),
         max_halo_shortfall=jnp.zeros((), h.dtype),
     )
@@ -1090,7 +1213,7 @@ def _wide_counts(cells_per_axis, coarse_cells_per_axis, positions, h, box, facto
 def _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier, minimum=None,
                     quantile=None, coarse_cells_per_axis=None, counts=None,
                     occupancy_multiplier=None, tail_multiplier=1.0, min_wide_rows=0,
-                    wide_stencil=0.5):
+                    wide_stencil=0.5, crowded=True):
     """Count the cell and stencil occupancies and the neighbours exactly on this grid (host
     side, numpy): the capacity with those counts times ``multiplier`` (and at least the
     capacities of ``minimum``, if given); with ``quantile`` the rows are as wide as that
@@ -1102,7 +1225,7 @@ def _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier
     the cell and stencil capacities instead, and the tail rows are ``tail_multiplier``
     times as wide as the counts need. ``min_wide_rows``: (two grids) at least this many wide
     rows, and ``wide_stencil`` times as many wide candidates (room for particles that become
-    wide later)."""
+    wide later). ``crowded``: (one grid) crowded rows where they pay (`_crowded_layout`)."""
     x = np.asarray(positions)  # (host side: numpy, nothing compiled)
     h = np.asarray(h, dtype=x.dtype)
     probe = NeighbourCapacity(1, 1, cells_per_axis, support, skin)
@@ -1146,13 +1269,77 @@ def _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier
         else:
             k = max(k, minimum.total_neighbours)
         c = max(c, minimum.cell_capacity)
-        t = max(t, minimum.candidates())
+        t = max(t, minimum.most_candidates())
     # round up, so that similar states share capacities and hence compiled functions
     k, c, t = _round_up(k, 4), _round_up(c, 2), _round_up(t, 8)
-    cap = NeighbourCapacity(k, c, cells_per_axis, support, skin, stencil_capacity=t,
-                            tail_rows=rows, tail_neighbours=width, **two).capped(n)
+    t = min(t, 3 ** sum(nc > 1 for nc in cells_per_axis) * c)
+    layout = {}
+    if crowded and not two and (minimum is None or minimum.crowded):
+        layout = _crowded_layout(cells_per_axis, x, box, occupancy, multiplier, t, minimum)
+    layout.setdefault("stencil_capacity", t)
+    cap = NeighbourCapacity(k, c, cells_per_axis, support, skin, tail_rows=rows,
+                            tail_neighbours=width, **two, **layout).capped(n)
+    if cap.crowded:
+        return cap
     return cap.replace(stencil_capacity=min(cap.stencil_capacity,
                                             cap.stencil_cells * cap.cell_capacity))
+
+
+# crowded rows only where they save at least this many distance tests per build (a table
+# entry counted as _TABLE_COST tests: building the per-cell candidate tables, a gather per
+# entry, costs ~25 tests of the hit test per entry): their section is compiled code of its
+# own (~0.3 s), which a small saving would not repay
+_CROWDED_SAVING = 2**21
+_TABLE_COST = 25
+
+
+def _crowded_layout(cells_per_axis, positions, box, occupancy, multiplier, t_full,
+                    minimum=None) -> dict:
+    """The crowded rows of a one-grid list (`NeighbourCapacity`'s ``crowded_rows``) as
+    capacity fields, or {} where one width of candidate rows is as cheap (host side, numpy).
+
+    The ordinary rows hold ``occupancy`` times a threshold T of the particles' stencil
+    occupancies; the particles above T (``multiplier`` times their number now, and their
+    cells) get crowded rows of ``t_full`` candidates. T minimises the distance tests plus the
+    candidate tables' entries (`_TABLE_COST` tests each) of one build; crowded rows are
+    chosen where they save at least half of those and `_CROWDED_SAVING`. With ``minimum``
+    (a crowded capacity) the layout is kept and never shrinks; the crowded cells get twice
+    the headroom of the rows."""
+    _, cells = _wrap_and_bin(cells_per_axis, positions, box)
+    n = cells.shape[0]
+    m = int(np.prod(cells_per_axis))
+    counts = np.append(np.bincount(cells, minlength=m), 0)
+    sums = counts[_stencil(cells_per_axis, box.periodic)[:m]].sum(axis=1)  # per cell
+    per_particle = np.sort(sums[cells])
+    per_cell = np.sort(sums[counts[:m] > 0])
+    thresholds = np.unique(per_particle)
+    above = n - np.searchsorted(per_particle, thresholds, side="right")
+    above_cells = per_cell.size - np.searchsorted(per_cell, thresholds, side="right")
+
+    def up8(a):
+        return (-(-np.asarray(a, dtype=np.int64) // 8)) * 8
+
+    t_main = up8(np.ceil(occupancy * thresholds))
+    rows = np.minimum(up8(np.maximum(np.ceil(multiplier * above), 8)), n)
+    # (twice the headroom for the cells: a dense region's edge spreads over more cells as
+    # it moves, while its particles stay as many: the rotor's crowded cells grow 60 -> 116,
+    # its crowded particles 3404 -> 3592)
+    n_cells = np.minimum(up8(np.maximum(np.ceil(2.0 * multiplier * above_cells), 8)), m)
+    if minimum is not None:
+        t_main = np.maximum(t_main, minimum.stencil_capacity)
+        rows = np.maximum(rows, minimum.crowded_rows)
+        n_cells = np.maximum(n_cells, minimum.crowded_cells)
+    cost = n * t_main + rows * t_full + _TABLE_COST * ((m + 1) * t_main + n_cells * t_full)
+    one_width = (n + _TABLE_COST * (m + 1)) * t_full
+    cost = np.where(t_main < t_full, cost, np.inf)
+    best = int(np.argmin(cost))
+    if minimum is None and not (cost[best] <= 0.5 * one_width
+                                and one_width - cost[best] >= _CROWDED_SAVING):
+        return {}
+    if not np.isfinite(cost[best]):
+        return {}
+    return dict(stencil_capacity=int(t_main[best]), crowded_rows=int(rows[best]),
+                crowded_candidates=int(t_full), crowded_cells=int(n_cells[best]))
 
 
 def size(
@@ -1173,6 +1360,7 @@ def size(
     tail_multiplier: float = 1.0,
     wide_fraction: float = 0.0,
     wide_stencil: float = 0.5,
+    crowded: bool = True,
 ) -> NeighbourCapacity:
     """The `NeighbourCapacity` of a neighbour list for these particles (host side, numpy;
     nothing is compiled). `allocate` is this and `build`.
@@ -1222,6 +1410,10 @@ def size(
             least ``wide_fraction * N`` wide rows.
         wide_stencil: with ``wide_fraction``, the wide candidates of a coarse stencil are at
             least this fraction of the wide rows (0.5).
+        crowded: (one grid) where the stencil occupancies spread (a dense region), crowded
+            rows (`NeighbourCapacity.crowded_rows`) where they save at least half of a
+            build's distance tests and table entries (True); False: every row tests as many
+            candidates as the most crowded stencil needs.
 
     Returns:
         The `NeighbourCapacity` (what a static config stores).
@@ -1240,7 +1432,8 @@ def size(
     if not 0.0 <= wide_fraction <= 1.0 or not 0.0 < wide_stencil <= 1.0:
         raise ValueError(f"neighbours: wide_fraction must be in [0, 1] and wide_stencil in "
                          f"(0, 1], got {wide_fraction} and {wide_stencil}")
-    extra = dict(occupancy_multiplier=occupancy_multiplier, tail_multiplier=tail_multiplier)
+    extra = dict(occupancy_multiplier=occupancy_multiplier, tail_multiplier=tail_multiplier,
+                 crowded=crowded)
     radius = float(support) * (1.0 + float(skin)) * float(np.max(h))
     width = max(radius * cell_margin, float(min_cell_width or 0.0))
     nc = _grid(box, width, x.shape[0], max_cells)
@@ -1431,6 +1624,8 @@ def brute_force(positions, smoothing_length, box: Box, *, support: float,
         max_wide_rows=jnp.asarray(0, jnp.int32),
         max_wide_candidates=jnp.asarray(0, jnp.int32),
         max_coarse_candidates=jnp.asarray(0, jnp.int32),
+        max_crowded_rows=jnp.asarray(0, jnp.int32),
+        max_crowded_cells=jnp.asarray(0, jnp.int32),
         max_h_growth=jnp.zeros((), h.dtype),
         max_halo_shortfall=jnp.zeros((), h.dtype),
     )

@@ -108,7 +108,7 @@ def _density_pass(capacity, x, m, h, config: Config, fields=None):
     `_thermodynamics` at the solved density for ``fields`` (dict of its u, P, v, B), or
     None without them: in the same program, one compile less per setup)."""
     args = (capacity, x, m, h, config, fields)
-    small = x.shape[0] * capacity.candidates() <= _UNOPTIMISED_TESTS
+    small = capacity.distance_tests(x.shape[0]) <= _UNOPTIMISED_TESTS
     fn, _ = _aot.compiled("setup-density", _density_pass_fn, args,
                           _SETUP_COMPILER_OPTIONS if small else None)
     return fn(*args)
@@ -142,7 +142,10 @@ def _solve_density(x, m, h, config: Config, headroom: Headroom, fields=None):
         skin = float(np.clip(0.9 * room, 0.1, widest))
         # a wide skin: h may double in one pass (a first guess far from the solution
         # converges in one or two passes instead of creeping up by the run's skin)
-        capacity = _nb.size(x, h, box, support=kernel.support, skin=skin, quantile=None)
+        # (one width of candidate rows: crowded rows are compiled code of their own, which
+        # one build does not repay; the rotor's pass compiled 0.4-0.6 s longer with them)
+        capacity = _nb.size(x, h, box, support=kernel.support, skin=skin, quantile=None,
+                            crowded=False)
         dens, overflow, failed, counts, covered, thermo = _density_pass(capacity, x, m, h, cfg,
                                                                         fields)
         h = np.asarray(dens.h)

@@ -852,9 +852,17 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
     if new.cells_per_axis == cap.cells_per_axis:  # occupancies were seen on this grid
         changes["cell_capacity"] = max(new.cell_capacity,
                                        math.ceil(multiplier * stats.get("max_occupancy", 0)))
-        if getattr(new, "stencil_capacity", None) is not None:
-            changes["stencil_capacity"] = max(
-                new.stencil_capacity, math.ceil(multiplier * stats.get("max_candidates", 0)))
+        seen = math.ceil(multiplier * stats.get("max_candidates", 0))
+        if getattr(new, "crowded_rows", 0) > 0:  # the most crowded stencil: a crowded row's
+            changes["crowded_candidates"] = max(new.crowded_candidates, seen)
+            if (getattr(cap, "crowded_rows", 0) > 0  # (as many crowded now, or fewer)
+                    and new.stencil_capacity >= cap.stencil_capacity):
+                for field, stat in (("crowded_rows", "max_crowded_rows"),
+                                    ("crowded_cells", "max_crowded_cells")):
+                    changes[field] = max(getattr(new, field), _nb._round_up(
+                        math.ceil(multiplier * stats.get(stat, 0)), 8))
+        elif getattr(new, "stencil_capacity", None) is not None:
+            changes["stencil_capacity"] = max(new.stencil_capacity, seen)
     new = dataclasses.replace(new, **changes)
     if new == cap:  # nothing visible to grow: grow everything
         grow = {"max_neighbours": math.ceil(multiplier * cap.max_neighbours),
@@ -864,6 +872,9 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
             grow["tail_neighbours"] = math.ceil(multiplier * cap.tail_neighbours)
         if getattr(cap, "stencil_capacity", None) is not None:
             grow["stencil_capacity"] = math.ceil(multiplier * cap.stencil_capacity)
+        if getattr(cap, "crowded_rows", 0) > 0:
+            grow.update({f: math.ceil(multiplier * getattr(cap, f))
+                         for f in ("crowded_rows", "crowded_candidates", "crowded_cells")})
         if cap.two_grids:
             grow.update({f: math.ceil(multiplier * getattr(cap, f))
                          for f in ("wide_rows", "wide_candidates", "coarse_candidates")})
@@ -891,6 +902,9 @@ def _describe(cap) -> str:
     tail = (f" + {cap.tail_rows} tail rows of {cap.tail_neighbours}" if cap.tail_rows else "")
     coarse = (f" + {cap.wide_rows} wide rows on {'x'.join(map(str, cap.coarse_cells_per_axis))}"
               if cap.two_grids else "")
+    if getattr(cap, "crowded_rows", 0) > 0:
+        coarse = (f", {cap.stencil_capacity} candidates + {cap.crowded_rows} crowded rows of "
+                  f"{cap.crowded_candidates}")
     return (f"max_neighbours {cap.max_neighbours}{tail}, cell_capacity {cap.cell_capacity}, "
             f"cells {'x'.join(map(str, cap.cells_per_axis))}{coarse}")
 

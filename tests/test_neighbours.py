@@ -47,10 +47,26 @@ def clumped(n, ndim, rng):
     return x, h
 
 
+def disc(n, ndim, rng):
+    """A lattice of n per axis with a central disc (ball) of radius 0.1 on a lattice
+    sqrt(10) times finer, as the rotor's, jittered by 10% of the spacing; h = 1.2 x the
+    local spacing."""
+    outer, h_out = lattice(n, ndim)
+    inner, h_in = lattice(int(np.sqrt(10.0) * n), ndim)
+    keep_out = np.linalg.norm(outer - 0.5, axis=1) >= 0.1
+    keep_in = np.linalg.norm(inner - 0.5, axis=1) < 0.1
+    x = np.concatenate([outer[keep_out], inner[keep_in]])
+    h = np.concatenate([h_out[keep_out], h_in[keep_in]])
+    x = x + 0.1 * (h / 1.2)[:, None] * rng.uniform(-1, 1, x.shape)
+    return np.clip(x, 0.0, 1.0 - 1e-9), h
+
+
 def make_case(ndim, periodic, dist, n, seed):
     rng = np.random.default_rng(seed)
     if dist == "lattice":
         x, h = lattice(n, ndim)
+    elif dist == "disc":
+        x, h = disc(n, ndim, rng)
     elif dist == "uniform":
         x, h = uniform(n, ndim, rng)
     else:
@@ -613,3 +629,138 @@ def test_grid_fits_compares_the_searched_cells_with_the_radius():
                                wide_rows=8, wide_candidates=8, coarse_candidates=8)
     assert nb.grid_fits(two, box, 0.2) and not nb.grid_fits(two, box, 0.25)
     assert not nb.grid_fits(two, box, 0.2, margin=1.3)  # 0.26 > 0.25
+
+
+# --------------------------------------------------------------------------------------
+# crowded rows (one grid, a dense region)
+
+
+CROWDED_CASES = [
+    (2, (False, False), "disc", 48),
+    (2, (True, True), "disc", 48),
+    (2, (True, False), "disc", 48),
+]
+
+
+def crowded_capacity(x, h, box, monkeypatch, **kwargs):
+    monkeypatch.setattr(nb, "_CROWDED_SAVING", 0)  # chosen wherever they halve the work
+    cap = nb.size(x, h, box, support=SUPPORT, fine_quantile=None, **kwargs)
+    assert cap.crowded and not cap.two_grids
+    return cap
+
+
+def crowded_counts(cap, x, box):
+    """(particles, occupied cells) whose stencil holds more than ``stencil_capacity``,
+    counted in numpy."""
+    _, cells = nb._wrap_and_bin(cap.cells_per_axis, x, box)
+    m = int(np.prod(cap.cells_per_axis))
+    counts = np.append(np.bincount(cells, minlength=m), 0)
+    sums = counts[nb._stencil(cap.cells_per_axis, box.periodic)[:m]].sum(axis=1)
+    return (int(np.sum(sums[cells] > cap.stencil_capacity)),
+            int(np.sum((sums > cap.stencil_capacity) & (counts[:m] > 0))))
+
+
+@pytest.mark.parametrize("blocked", [False, True])
+@pytest.mark.parametrize("ndim,periodic,dist,n", CROWDED_CASES)
+def test_crowded_rows_match_brute_force_and_the_one_width_list(ndim, periodic, dist, n,
+                                                               blocked, monkeypatch):
+    """Crowded rows (the particles of cells whose stencil holds more than the ordinary
+    rows' candidates, searched on their own) give exactly brute force's pairs, with tail
+    rows and in blocks of rows too, and the very rows, in the same order, of the list whose
+    every row tests the most crowded stencil's candidates; with fewer distance tests."""
+    x, h, box = make_case(ndim, periodic, dist, n, seed=ndim * 5 + n)
+    cap = crowded_capacity(x, h, box, monkeypatch)
+    one = cap.replace(stencil_capacity=cap.crowded_candidates, crowded_rows=0)
+    n_particles = len(x)
+    assert (cap.distance_tests(n_particles) < one.distance_tests(n_particles)
+            == n_particles * cap.crowded_candidates)
+    if blocked:
+        monkeypatch.setattr(nb, "_MAX_TEST_ENTRIES", 997)
+    nl = jax.jit(nb.build.__wrapped__, static_argnums=0)(cap, x, h, box)
+    rows, cells = crowded_counts(cap, x, box)
+    assert (int(nl.max_crowded_rows), int(nl.max_crowded_cells)) == (rows, cells)
+    assert 0 < rows <= cap.crowded_rows and 0 < cells <= cap.crowded_cells
+    assert_well_formed(nl)
+    assert_matches_brute_force(nl, x, h, box)
+    assert nl.capacity.tail_rows > 0 and int(nl.max_tail_rows) > 0
+    ref = nb.build(one, x, h, box)
+    for name in ("idx", "count", "tail_ids", "tail_idx", "max_count", "max_candidates"):
+        np.testing.assert_array_equal(np.asarray(getattr(nl, name)),
+                                      np.asarray(getattr(ref, name)), err_msg=name)
+
+
+def test_crowded_rows_flag_every_buffer(monkeypatch):
+    """Each crowded buffer at the count found holds; one less overflows, the rows held are
+    true neighbours, and `reallocate` cures it keeping the layout."""
+    x, h, box = make_case(2, (True, True), "disc", 48, seed=3)
+    cap = crowded_capacity(x, h, box, monkeypatch)
+    nl = nb.build(cap, x, h, box)
+    exact = cap.replace(crowded_rows=int(nl.max_crowded_rows),
+                        crowded_cells=int(nl.max_crowded_cells),
+                        crowded_candidates=int(nl.max_candidates))
+    assert_matches_brute_force(nb.build(exact, x, h, box), x, h, box)
+    full = row_sets(nl)
+    for name in ("crowded_rows", "crowded_cells", "crowded_candidates"):
+        bad = nb.build(exact.replace(**{name: getattr(exact, name) - 1}), x, h, box)
+        assert bool(bad.overflow), name
+        assert all(set(r) <= set(f) for r, f in zip(row_sets(bad), full)), name
+        cured = nb.reallocate(bad, x, h, box)
+        assert cured.capacity.crowded and cured.capacity.cells_per_axis == cap.cells_per_axis
+        assert_matches_brute_force(cured, x, h, box)
+
+
+def test_crowded_rows_where_a_dense_disc_would_widen_every_row():
+    """`size` gives a lattice with a 10x denser disc (the rotor's layout) crowded rows at
+    the default thresholds (they halve a build's work and save more than
+    `_CROWDED_SAVING`), a uniform lattice none; a bad crowded capacity is a clear error."""
+    box = Box([-0.5, -0.5], [0.5, 0.5], periodic=True)
+    outer, _ = lattice(90, 2)
+    outer = outer - 0.5
+    inner, _ = lattice(285, 2)
+    inner = inner - 0.5
+    r_out, r_in = np.linalg.norm(outer, axis=1), np.linalg.norm(inner, axis=1)
+    x = np.concatenate([outer[r_out >= 0.1], inner[r_in < 0.1]])
+    h = np.where(np.linalg.norm(x, axis=1) < 0.1, 1.2 / 285, 1.2 / 90)
+    cap = nb.size(x, h, box, support=SUPPORT)
+    assert cap.crowded and not cap.two_grids
+    assert cap.distance_tests(len(x)) < 0.6 * len(x) * cap.crowded_candidates
+    nl = nb.build(cap, x, h, box)
+    assert not bool(nl.overflow) and 0 < int(nl.max_crowded_rows) <= cap.crowded_rows
+    assert not nb.size(outer, np.full(len(outer), 1.2 / 90), box, support=SUPPORT).crowded
+    assert not nb.size(x, h, box, support=SUPPORT, crowded=False).crowded
+    with pytest.raises(ValueError, match="crowded_candidates > stencil_capacity"):
+        cap.replace(crowded_candidates=cap.stencil_capacity)
+    with pytest.raises(ValueError, match="one grid"):
+        nb.NeighbourCapacity(8, 8, (4, 4), SUPPORT, stencil_capacity=8, crowded_rows=8,
+                             crowded_candidates=16, crowded_cells=4,
+                             coarse_cells_per_axis=(2, 2), wide_rows=1, wide_candidates=1,
+                             coarse_candidates=1)
+
+
+def test_reallocation_grows_the_crowded_rows_from_the_list_statistics(monkeypatch):
+    """A run's re-allocation (`jspmhd.simulation._grown_config`) after a crowded buffer
+    overflowed keeps the grid and the layout and grows the crowded rows, cells and
+    candidates past what the failed evaluation saw (times the multiplier)."""
+    import types
+
+    from jspmhd.simulation import _grown_config
+
+    x, h, box = make_case(2, (True, True), "disc", 48, seed=3)
+    cap = crowded_capacity(x, h, box, monkeypatch)
+    nl = nb.build(cap, x, h, box)
+    seen = {"max_crowded_rows": cap.crowded_rows + 40, "max_crowded_cells": cap.crowded_cells + 9,
+            "max_candidates": cap.crowded_candidates + 24}
+    stats = {k: jnp.asarray(getattr(nl, k)) for k in (
+        "max_count", "max_occupancy", "max_tail_rows", "max_radius", "max_h_growth")}
+    stats.update({k: jnp.asarray(v) for k, v in seen.items()})
+    particles = types.SimpleNamespace(x=jnp.asarray(x), h=jnp.asarray(h))
+    carry = types.SimpleNamespace(particles=particles, nb_stats=stats, t=jnp.asarray(0.1))
+    config = jspmhd.Config(box=box).replace(neighbours=cap)
+    _, new = _grown_config(config, carry, particles, 1.5)
+    assert new.crowded and new.cells_per_axis == cap.cells_per_axis
+    assert new.stencil_capacity >= cap.stencil_capacity
+    assert new.crowded_rows >= 1.5 * seen["max_crowded_rows"]
+    assert new.crowded_cells >= 1.5 * seen["max_crowded_cells"]
+    assert new.crowded_candidates >= min(1.5 * seen["max_candidates"],
+                                         new.stencil_cells * new.cell_capacity)
+    assert_matches_brute_force(nb.build(new, x, h, box), x, h, box)
