@@ -963,7 +963,10 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         lookup_cr = _table_lookup(c_cand_id, lay_cr["n_slots"])
         c_total = jnp.sum(jax.lax.population_count(c_words).astype(jnp.int32), axis=-1,
                           dtype=jnp.int32)
-        c_idx = _compact_rows(lay_cr, lookup_cr, n, c_words, (c_cell,), 0, k_max)
+        # (their tail slots too, in the same compaction: one compiled search, not two)
+        c_idx = _compact_rows(lay_cr, lookup_cr, n, c_words, (c_cell,), 0,
+                              k_max + capacity.tail_neighbours)
+        c_idx, c_tail_rows = c_idx[:, :k_max], c_idx[:, k_max:]
         c_row = jnp.arange(c_rows, dtype=jnp.int32)
         # the crowded rows replace the (partial) ordinary rows of the same particles
         c_ids = jnp.where(c_valid, order[safe_c], n)
@@ -985,9 +988,7 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
             tail_idx = jnp.where((w_slot[safe] < w_rows)[:, None], w_tail, tail_idx)
         if crowded:
             cs = jnp.minimum(c_slot[safe], c_rows - 1)
-            c_tail = _compact_rows(lay_cr, lookup_cr, n, c_words[cs], (c_cell[cs],), k_max,
-                                   k_tail)
-            tail_idx = jnp.where((c_slot[safe] < c_rows)[:, None], c_tail, tail_idx)
+            tail_idx = jnp.where((c_slot[safe] < c_rows)[:, None], c_tail_rows[cs], tail_idx)
         tail_idx = jnp.where((tail_ids < n)[:, None], tail_idx, n)
     else:
         tail_ids = jnp.zeros((0,), jnp.int32)
