@@ -1287,10 +1287,11 @@ def _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier
 
 
 # crowded rows only where they save at least this many distance tests per build (a table
-# entry counted as _TABLE_COST tests: building the per-cell candidate tables, a gather per
-# entry, costs ~25 tests of the hit test per entry): their section is compiled code of its
-# own (~0.3 s), which a small saving would not repay
-_CROWDED_SAVING = 2**21
+# entry counted as _TABLE_COST tests: the rotor's per-cell candidate tables, 1025 x 1364
+# entries, cost ~25 tests of its hit test per entry; in cache, as Orszag-Tang's 530 x 640,
+# ~4): their section is compiled code of its own (the rotor's chunk compiled ~0.8 s longer),
+# which a build must repay in a few hundred steps (the rotor saves 20-25 ms per build)
+_CROWDED_SAVING = 2**23
 _TABLE_COST = 25
 
 
