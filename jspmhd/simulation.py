@@ -813,7 +813,7 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
             f"{float(carry.t):.6g}; the flow has run away (check u >= 0, or try a smaller "
             "courant number)") from None
     growth = stats.get("max_h_growth", 0.0)
-    if growth >= cap.skin * (1 - 1e-6):
+    if growth >= cap.skin * (1 - 1e-6) and not _buffers_overflowed(cap, stats, box):
         # h outgrew the skin in one evaluation (a violent expansion, or a prediction far
         # off; the solve stops at the skin, so the growth needed is not known): twice the
         # skin, at least the default, and everything sized afresh for it
@@ -885,6 +885,30 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
             "neighbours: the list overflows with every buffer at its largest (N particles); "
             f"the flow has run away by t = {float(carry.t):.6g}")
     return _with_capacity(config, new), new
+
+
+def _buffers_overflowed(cap, stats: dict, box) -> bool:
+    """Whether a list with capacity ``cap`` and statistics ``stats`` overflowed a buffer
+    (rows, cells, candidates, crowded or wide rows) or its grid. Its rows were then
+    truncated, and an h solve on them grows h (fewer neighbours, less density): its reaching
+    the skin says nothing of the skin needed."""
+    count = stats.get("max_count", 0)
+    if cap.tail_rows > 0:
+        rows = (count > cap.total_neighbours) or stats.get("max_tail_rows", 0) > cap.tail_rows
+    else:
+        rows = count > cap.max_neighbours
+    most = cap.most_candidates() if hasattr(cap, "most_candidates") else cap.candidates()
+    over = [rows, stats.get("max_occupancy", 0) > cap.cell_capacity,
+            stats.get("max_candidates", 0) > most,
+            not _nb.grid_fits(cap, box, stats.get("max_radius", 0.0))]
+    if getattr(cap, "crowded_rows", 0) > 0:
+        over += [stats.get("max_crowded_rows", 0) > cap.crowded_rows,
+                 stats.get("max_crowded_cells", 0) > cap.crowded_cells]
+    if cap.two_grids:
+        over += [stats.get("max_wide_rows", 0) > cap.wide_rows,
+                 stats.get("max_wide_candidates", 0) > cap.wide_candidates,
+                 stats.get("max_coarse_candidates", 0) > cap.coarse_candidates]
+    return any(bool(o) for o in over)
 
 
 def _with_capacity(config: Config, capacity) -> Config:

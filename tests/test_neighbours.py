@@ -764,3 +764,36 @@ def test_reallocation_grows_the_crowded_rows_from_the_list_statistics(monkeypatc
     assert new.crowded_candidates >= min(1.5 * seen["max_candidates"],
                                          new.stencil_cells * new.cell_capacity)
     assert_matches_brute_force(nb.build(new, x, h, box), x, h, box)
+
+
+def test_a_run_that_outgrows_its_crowded_rows_reallocates_and_equals_one_width(
+        monkeypatch):
+    """A rotor run on crowded rows and cells one short of what its start needs
+    re-allocates them (from the failed evaluation's list statistics) and goes on, with the
+    very results of the run whose every row tests the most crowded stencil (the same lists,
+    the same sums), step for step."""
+    monkeypatch.setattr(nb, "_CROWDED_SAVING", 0)
+    p, cfg = jspmhd.problems.rotor(resolution=60 * np.sqrt(10.0))  # 4612 particles
+    cap = cfg.neighbours
+    assert cap.crowded
+    nl = nb.build(cap, p.x, p.h, cfg.box)
+    tight = cap.replace(crowded_rows=int(nl.max_crowded_rows) - 1,
+                        crowded_cells=int(nl.max_crowded_cells) - 1)
+    one = cap.replace(stencil_capacity=cap.crowded_candidates, crowded_rows=0)
+    messages = []
+    final, series = jspmhd.run(p, cfg.replace(neighbours=tight), 0.004, progress=False,
+                               log=messages.append)
+    ref, ref_series = jspmhd.run(p, cfg.replace(neighbours=one), 0.004, progress=False,
+                                 log=None)
+    assert any("re-allocated" in m for m in messages), messages
+    # (not the skin: the failed evaluation's h solve ran on truncated rows)
+    assert "skin" not in messages[0] and "crowded rows" in messages[0]
+    # the same lists; the two programs are compiled apart (the tests' unoptimised XLA
+    # fuses their sums differently), so the same steps and states to the round-off of six
+    # steps (the energy rates hold cancellations: 3e-9 relative between two valid lists
+    # of this state); at XLA's default level bitwise (the default rotor run, 289 datasets)
+    np.testing.assert_allclose(series["time"], ref_series["time"], rtol=1e-13, atol=0)
+    for name in ("x", "v", "Brho", "energy", "h"):
+        a, b = np.asarray(getattr(final, name)), np.asarray(getattr(ref, name))
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * np.max(np.abs(b)),
+                                   err_msg=name)
