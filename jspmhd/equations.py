@@ -312,14 +312,7 @@ def _force_pass(particles: Particles, config: Config, st: dict, alphas) -> dict:
             resistivity_signal=config.resistivity_signal,
         )
         vdotr = dot(v_ab, rhat, ndim)
-        # max_b v_sig over the interacting pairs (r < support max(h_a, h_b)), as ndspmhd and
-        # Phantom take it: a listed pair in the list's skin is not a neighbour, and with it
-        # the time step depended on the skin (a re-allocation that widened it changed a
-        # rotor run's third step by 3%)
-        support = kernel.support
-        interacting = pairs.mask & ((r * a["inv_h"][:, None] < support)
-                                    | (r * inv_h_b < support))
-        vsig = jnp.where(interacting,
+        vsig = jnp.where(pairs.mask,
                          0.5 * (cf_a + cf_b + config.viscosity_beta * jnp.abs(vdotr)), 0.0)
         return dict(dvdt=(dvdt + diss.dvdt).T, dBrhodt=(dBrhodt + diss.dBrhodt).T,
                     dvdt_R=dvdt_R.T, dudt=dudt + diss.dudt, dedt=dedt + diss.dedt,

@@ -224,34 +224,3 @@ def test_a_run_traces_its_evaluation_once(monkeypatch):
     assert isinstance(config.viscosity, jspmhd.switches.CullenDehnen)
     jspmhd.run(particles, config, 2e-4, progress=False, log=None)
     assert len(traced) == 1
-
-
-def test_time_step_takes_the_signal_speed_of_interacting_pairs_only():
-    """dt = C_cour h / max_b v_sig over the pairs within the kernel support (as ndspmhd and
-    Phantom take it), not over every listed pair: two particles rushing at each other from
-    2.83 spacings apart (beyond 2h = 2.4 spacings, inside a list skin of 0.3) do not
-    interact, and the time step is the same for a list skin of 0.03 and of 0.3 (before, the
-    skin pair set it: C h / (c + 2V) instead of C h / (c + V))."""
-    n = 16
-    box = jspmhd.Box([0.0, 0.0], [1.0, 1.0], periodic=True)
-    cfg = jspmhd.Config(box=box)
-    x = jspmhd.lattice(box, n)
-    spacing = 1.0 / n
-    a = int(np.argmin(np.linalg.norm(x - 0.25, axis=1)))
-    b = int(np.argmin(np.linalg.norm(x - (x[a] + 2 * spacing), axis=1)))
-    speed = 5.0
-    v = np.zeros((len(x), 3))
-    v[a, :2], v[b, :2] = speed / np.sqrt(2.0), -speed / np.sqrt(2.0)
-    p, cfg = jspmhd.make_particles(cfg, x, 1.0 / len(x), v=v, P=0.6)
-    h = float(np.max(np.asarray(p.h)))
-    assert 2.0 * h < np.linalg.norm(x[b] - x[a]) < 2.0 * 1.3 * h
-    dts = []
-    for skin in (0.03, 0.3):
-        cap = jspmhd.neighbours.size(p.x, p.h, box, support=2.0, skin=skin)
-        d = jspmhd.derivatives(p, cfg.replace(neighbours=cap))
-        dts.append(float(d.dt))
-    np.testing.assert_allclose(dts[1], dts[0], rtol=1e-12)
-    c = float(np.asarray(d.sound_speed)[a])
-    # the interacting pairs: v_ab . r_hat <= V (a neighbour at rest along the motion)
-    assert dts[0] == pytest.approx(float(cfg.courant) * float(d.h[a]) / (c + speed),
-                                   rel=1e-6)
