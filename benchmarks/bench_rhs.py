@@ -7,10 +7,13 @@ dissipation, signal speeds). Each stage is compiled on its own and timed after c
 (integrator and diagnostics included). Also the autodiff force of the Lagrangian.
 
     python benchmarks/bench_rhs.py [--resolution 128] [--repeats 20] [--state RUN.h5]
-                                   [--snapshot -1] [--dtype float64] [--scaling 64,128,256,512]
+                                   [--snapshot -1] [--problem NAME] [--dtype float64]
+                                   [--scaling 64,128,256,512]
 
 ``--state`` times a snapshot of a run file (e.g. the last one of ``jspmhd run orszag-tang``,
-after the neighbour re-allocations of the run), with the capacities stored in it.
+after the neighbour re-allocations of the run), with the capacities stored in it;
+``--problem NAME`` the initial state of a registered problem at its default size (e.g.
+``rotor``).
 ``--scaling`` prints the RHS time for several resolutions and the log-log slope.
 """
 
@@ -53,6 +56,9 @@ def _state(args):
 
         particles, config = io.load_particles(args.state, args.snapshot)
         label = f"{args.state} snapshot {args.snapshot}"
+    elif getattr(args, "problem", None):
+        particles, config = jspmhd.problems.get_problem(args.problem).setup()
+        label = f"{args.problem} initial state (default size)"
     else:
         particles, config = jspmhd.problems.orszag_tang(resolution=args.resolution)
         label = f"orszag-tang {args.resolution}^2 initial state"
@@ -120,6 +126,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--state", default=None, help="a run file (HDF5) to take the state from")
     ap.add_argument("--snapshot", type=int, default=-1)
+    ap.add_argument("--problem", default=None,
+                    help="a registered problem's initial state at its default size")
     ap.add_argument("--dtype", default="float64", choices=("float32", "float64"))
     ap.add_argument("--no-autodiff", action="store_true")
     ap.add_argument("--scaling", default=None, help="comma-separated resolutions")

@@ -1,10 +1,12 @@
 """Where one leapfrog step spends its time, kernel by kernel (XLA's own trace events).
 
     python benchmarks/profile_step.py [--resolution 128] [--state RUN.h5] [--snapshot -1]
-                                      [--steps 10] [--top 30] [--dtype float64]
+                                      [--problem NAME] [--steps 10] [--top 30]
+                                      [--dtype float64]
 
 Compiles one step of `jspmhd.run`'s loop (the evaluation, the integrator and the
-diagnostics row) for Orszag-Tang (or a snapshot of a run file, with its capacities), runs
+diagnostics row) for Orszag-Tang (or a snapshot of a run file, with its capacities, or a
+registered problem's initial state with ``--problem``), runs
 it ``--steps`` times under `jax.profiler.trace` with a Perfetto trace, and prints for the
 ``--top`` compiled kernels (XLA fusions and other HLO instructions) their time per step,
 their calls per step (a kernel inside the pair passes' ``lax.map`` runs once per block of
@@ -63,6 +65,8 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--state", default=None, help="a run file (HDF5) to take the state from")
     ap.add_argument("--snapshot", type=int, default=-1)
+    ap.add_argument("--problem", default=None,
+                    help="a registered problem's initial state at its default size")
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--top", type=int, default=30)
     ap.add_argument("--dtype", default="float64", choices=("float32", "float64"))

@@ -129,3 +129,10 @@ def test_bench_compile_runs_at_toy_size(capsys):
                             "+force pass (RHS)"]
     assert all(seconds > 0 for seconds in stages.values())
     assert "stages_compile_s" in capsys.readouterr().out
+
+
+def test_profile_step_takes_a_registered_problem(capsys):
+    rows = _load("profile_step").main(["--problem", "shock-tube", "--steps", "2", "--top", "3"])
+    out = capsys.readouterr().out
+    assert "shock-tube initial state" in out and "239 particles" in out
+    assert 0 < len(rows) <= 3 and all(r["ms_per_step"] > 0 for r in rows)
