@@ -1090,12 +1090,13 @@ def _wrap_and_bin(cells_per_axis, positions, box):
 _COMPILED_COUNT_PAIRS = 2**25
 
 
-def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True):
+def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True, rows=None):
     """Exact (max cell occupancy, max stencil occupancy, neighbour counts (N,)) on a grid
     (same binning and pair arithmetic as `build`): on the host with numpy, one stencil offset
     at a time so that memory stays O(N * cell occupancy), or for many candidate pairs
     (``_COMPILED_COUNT_PAIRS``) with `build` itself (its ``count``, exact at any row width
-    when no cell or stencil overflows)."""
+    when no cell or stencil overflows). ``rows`` (N,) bool: count only those particles'
+    neighbours in numpy (the others' counts are 0)."""
     xw, cells = _wrap_and_bin(cells_per_axis, positions, box)
     r2_own = (factor * np.asarray(h, dtype=xw.dtype)) ** 2
     n = xw.shape[0]
@@ -1105,7 +1106,8 @@ def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True):
     stencil_sums = counts[nbr].sum(axis=1)  # candidates per cell
     occupancy = max(int(counts.max()), 1)
     stencil_occupancy = max(int(stencil_sums.max()), 1)
-    if pairs and int(np.dot(counts[:n_cells], stencil_sums)) > _COMPILED_COUNT_PAIRS:
+    if pairs and rows is None and (int(np.dot(counts[:n_cells], stencil_sums))
+                                   > _COMPILED_COUNT_PAIRS):
         # support * (1 + skin) = factor: the same radii as the list being sized; capacities
         # rounded up (the counts stay exact) so that similar states share the compiled probe
         probe = NeighbourCapacity(1, _round_up(occupancy, 8), cells_per_axis, factor, 0.0,
@@ -1120,10 +1122,11 @@ def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True):
     start = np.concatenate([[0], np.cumsum(counts)[:-1]])
     size = np.asarray(box.size, dtype=xw.dtype)
     neighbours = np.zeros(n, dtype=np.int64)
+    own = np.arange(n) if rows is None else np.flatnonzero(rows)
     for s in range(nbr.shape[1] if pairs else 0):
-        other = nbr[cells, s]  # (N,) the stencil cell s of every particle
+        other = nbr[cells[own], s]  # the stencil cell s of every (counted) particle
         reps = counts[other]
-        a = np.repeat(np.arange(n), reps)
+        a = np.repeat(own, reps)
         first = np.repeat(start[other] - np.cumsum(reps) + reps, reps)
         b = order[first + np.arange(a.size)]
         r2 = 0.0
@@ -1221,15 +1224,23 @@ def _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier
     quantile of the counts (plus headroom) and the crowded rest goes into tail rows. With
     ``coarse_cells_per_axis`` a two-grid capacity (`NeighbourCapacity`): the neighbours are
     counted on the coarse grid, the wide particles (at least N/32 rows) and the coarse
-    stencils sized too. Given ``counts`` (N,) (the neighbour counts at these radii), only
-    the occupancies are counted. ``occupancy_multiplier`` (default ``multiplier``) sizes
-    the cell and stencil capacities instead, and the tail rows are ``tail_multiplier``
+    stencils sized too. Given ``counts`` (N,) (the neighbour counts at these radii; -1
+    where unknown, counted here), only the occupancies are counted.
+    ``occupancy_multiplier`` (default ``multiplier``) sizes the cell and stencil capacities
+    instead, and the tail rows are ``tail_multiplier``
     times as wide as the counts need. ``min_wide_rows``: (two grids) at least this many wide
     rows, and ``wide_stencil`` times as many wide candidates (room for particles that become
     wide later). ``crowded``: (one grid) crowded rows where they pay (`_crowded_layout`)."""
     x = np.asarray(positions)  # (host side: numpy, nothing compiled)
     h = np.asarray(h, dtype=x.dtype)
     probe = NeighbourCapacity(1, 1, cells_per_axis, support, skin)
+    if counts is not None and np.any(np.asarray(counts) < 0):  # the unknown ones counted
+        counts = np.asarray(counts, dtype=np.int64)
+        unknown = counts < 0
+        searched = (cells_per_axis if coarse_cells_per_axis is None  # (wide enough for
+                    else coarse_cells_per_axis)                     # every radius)
+        counted = _host_counts(searched, x, h, box, probe.radius_factor, rows=unknown)[2]
+        counts = np.where(unknown, counted, counts)
     n = x.shape[0]
     occupancy = multiplier if occupancy_multiplier is None else occupancy_multiplier
     two = {}
@@ -1404,7 +1415,8 @@ def size(
         fine_quantile: the quantile of the search radii that sizes the fine grid of two
             grids (0.9); None: always one grid.
         neighbour_counts: the neighbour counts (N,) at these radii, where they are known
-            already (`listed_counts` on a wider list); None: counted here.
+            already (`listed_counts` on a wider list), -1 for those counted here; None:
+            all counted here.
         occupancy_multiplier: headroom factor on the cell and stencil occupancies only
             (default ``capacity_multiplier``): a flow that compresses needs more there.
         tail_multiplier: factor on the width of the tail rows (1).

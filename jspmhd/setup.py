@@ -95,7 +95,7 @@ def _density_pass_fn(capacity, x, m, h, config: Config, fields=None):
     # run radius lies inside the list's radius of its particle
     factor = capacity.support * (1.0 + _nb.DEFAULT_SKIN)
     counts = _nb.listed_counts(idx, x, dens.h, config.box, factor)
-    covered = jnp.all(factor * dens.h * (1.0 + 1e-9) <= capacity.radius_factor * h)
+    covered = factor * dens.h * (1.0 + 1e-9) <= capacity.radius_factor * h
     thermo = None if fields is None else _thermodynamics(config, dens.rho, **fields)
     return dens, nl.overflow, unconverged(config, dens.info, nl.overflow), counts, covered, thermo
 
@@ -104,7 +104,7 @@ def _density_pass(capacity, x, m, h, config: Config, fields=None):
     """Neighbour list and h solve for ``capacity`` (compiled once per capacity and shapes;
     with ``_SETUP_COMPILER_OPTIONS`` up to ``_UNOPTIMISED_TESTS`` distance tests). Returns
     (DensityResult, overflow, unconverged, the neighbour counts (N,) at the run's search
-    radii (support (1 + DEFAULT_SKIN) h), whether this list holds all of them, and
+    radii (support (1 + DEFAULT_SKIN) h), whether this list holds all of them (N,), and
     `_thermodynamics` at the solved density for ``fields`` (dict of its u, P, v, B), or
     None without them: in the same program, one compile less per setup)."""
     args = (capacity, x, m, h, config, fields)
@@ -160,11 +160,14 @@ def _solve_density(x, m, h, config: Config, headroom: Headroom, fields=None):
     # headroom for an evolving flow (by default cells 25% wider than the search radius: h
     # may grow that much before the grid must be rebuilt; 1.5x the counted neighbours)
     # (the neighbour counts from the pass: counting them again on the host took 0.1 s in
-    # 2D and 1.4 s for the 3D blast wave, with a compiled count)
+    # 2D and 1.4 s for the 3D blast wave, with a compiled count; the rows whose run radius
+    # reaches past this list's, -1, are counted on the host: the rotor's disc edge, where
+    # the solved h outgrew the first guess's skin, instead of all, 0.14 s)
     capacity = _nb.size(x, h, box, support=kernel.support, cell_margin=headroom.h_growth,
                         occupancy_multiplier=headroom.occupancy, tail_multiplier=headroom.tail,
                         skin=headroom.skin, wide_fraction=headroom.wide,
-                        neighbour_counts=np.asarray(counts) if bool(covered) else None)
+                        neighbour_counts=np.where(np.asarray(covered), np.asarray(counts),
+                                                  -1))
     return dens.h, dens.rho, dens.omega, capacity, thermo
 
 

@@ -206,6 +206,16 @@ def test_counts_on_a_wider_list_equal_the_sizing_counts(ndim, periodic, dist, n)
     assert counts.max() > 0
     fed = nb.size(x, grown, box, support=SUPPORT, neighbour_counts=counts)
     assert fed == nb.size(x, grown, box, support=SUPPORT)
+    # counts known for some particles only (-1 for the rest, counted by `size`), on one
+    # grid and on two (whose counts come from the coarse grid)
+    partial = np.where(rng.random(counts.shape) < 0.3, -1, counts)
+    assert (partial < 0).any() and (partial >= 0).any()
+    for fine_quantile in (None, 0.3):
+        kwargs = dict(support=SUPPORT, fine_quantile=fine_quantile)
+        if fine_quantile is not None:
+            kwargs["wide_fraction"] = 0.05  # two grids wherever the fine grid is finer
+        assert (nb.size(x, grown, box, neighbour_counts=partial, **kwargs)
+                == nb.size(x, grown, box, **kwargs))
 
 
 # --------------------------------------------------------------------------------------
