@@ -699,6 +699,22 @@ def test_crowded_rows_match_brute_force_and_the_one_width_list(ndim, periodic, d
                                       np.asarray(getattr(ref, name)), err_msg=name)
 
 
+def test_crowded_rows_match_brute_force_with_x64_off(monkeypatch):
+    """Crowded rows with 32-bit hit words (``jspmhd run --dtype float32``): exact."""
+    x, h, box = make_case(2, (True, True), "disc", 48, seed=11)
+    previous = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", False)
+    try:
+        x32, h32 = x.astype(np.float32), h.astype(np.float32)
+        box32 = Box(np.zeros(2, np.float32), np.ones(2, np.float32), True)
+        cap = crowded_capacity(x32, h32, box32, monkeypatch)
+        nl = nb.build(cap, x32, h32, box32)
+        assert int(nl.max_crowded_rows) > 0 and not bool(nl.overflow)
+        assert row_sets(nl) == row_sets(nb.brute_force(x32, h32, box32, support=SUPPORT))
+    finally:
+        jax.config.update("jax_enable_x64", previous)
+
+
 def test_crowded_rows_flag_every_buffer(monkeypatch):
     """Each crowded buffer at the count found holds; one less overflows, the rows held are
     true neighbours, and `reallocate` cures it keeping the layout."""
