@@ -91,6 +91,7 @@ __all__ = [
     "NeighbourList",
     "allocate",
     "brute_force",
+    "buffers_overflowed",
     "listed_counts",
     "size",
     "build",
@@ -999,21 +1000,12 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
     max_count = jnp.max(total)
     max_occupancy = jnp.max(count[:m])
     max_radius = capacity.radius_factor * jnp.max(h)
-    overflow = (
-        (max_count > k_max + (k_tail if m_tail > 0 else 0))
-        | ((n_heavy > m_tail) if m_tail > 0 else (max_count > k_max))
-        | (max_occupancy > capacity.cell_capacity)
-        | (max_candidates > (t_c if crowded else t_max))
-    )
-    if crowded:
-        overflow = overflow | (n_crowded > c_rows) | (n_crowded_cells > c_cells)
-    if two:
-        overflow = (overflow | (extra["max_wide_rows"] > w_rows)
-                    | (extra["max_wide_candidates"] > t_wide)
-                    | (extra["max_coarse_candidates"] > t_coarse)
-                    | _overflow_geometry(capacity.coarse_cells_per_axis, box, max_radius))
-    else:
-        overflow = overflow | _overflow_geometry(capacity.cells_per_axis, box, max_radius)
+    stats = dict(max_count=max_count, max_tail_rows=n_heavy, max_occupancy=max_occupancy,
+                 max_candidates=max_candidates, max_crowded_rows=n_crowded,
+                 max_crowded_cells=n_crowded_cells, **extra)
+    searched = capacity.coarse_cells_per_axis if two else capacity.cells_per_axis
+    overflow = (buffers_overflowed(capacity, stats)
+                | _overflow_geometry(searched, box, max_radius))
     zero = jnp.zeros((), jnp.int32)
     return NeighbourList(
         idx=idx,
@@ -1035,6 +1027,34 @@ def build(capacity: NeighbourCapacity, positions, smoothing_length, box: Box) ->
         max_h_growth=jnp.zeros((), h.dtype),
         max_halo_shortfall=jnp.zeros((), h.dtype),
     )
+
+
+def buffers_overflowed(capacity: NeighbourCapacity, stats):
+    """Whether a list of ``capacity`` with the statistics ``stats`` (a mapping of the
+    `NeighbourList` ``max_*`` names to scalars: arrays in `build`, numbers on the host; a
+    missing one counts as 0) overflowed one of its buffers: rows (with the tail rows),
+    cells, candidates, crowded rows and cells, wide rows. Its rows are then truncated (the
+    grid's own check, h outgrowing the cells, is apart: `grid_fits`)."""
+    cap = capacity
+
+    def stat(name):
+        return stats.get(name, 0)
+
+    if cap.tail_rows > 0:
+        rows = (stat("max_count") > cap.total_neighbours) | (stat("max_tail_rows")
+                                                             > cap.tail_rows)
+    else:
+        rows = stat("max_count") > cap.max_neighbours
+    over = (rows | (stat("max_occupancy") > cap.cell_capacity)
+            | (stat("max_candidates") > cap.most_candidates()))
+    if cap.crowded:
+        over = (over | (stat("max_crowded_rows") > cap.crowded_rows)
+                | (stat("max_crowded_cells") > cap.crowded_cells))
+    if cap.two_grids:
+        over = (over | (stat("max_wide_rows") > cap.wide_rows)
+                | (stat("max_wide_candidates") > cap.wide_candidates)
+                | (stat("max_coarse_candidates") > cap.coarse_candidates))
+    return over
 
 
 def update(nlist: NeighbourList, positions, smoothing_length, box: Box) -> NeighbourList:
@@ -1090,6 +1110,17 @@ def _wrap_and_bin(cells_per_axis, positions, box):
 _COMPILED_COUNT_PAIRS = 2**25
 
 
+def _occupancies(cells_per_axis, positions, box):
+    """Host-side binning on a grid: (wrapped positions (N, ndim), cell of each (N,),
+    particles per cell (M + 1,) with the empty cell last, the stencil table (M, S), the
+    particles in each cell's stencil (M,))."""
+    xw, cells = _wrap_and_bin(cells_per_axis, positions, box)
+    n_cells = int(np.prod(cells_per_axis))
+    counts = np.append(np.bincount(cells, minlength=n_cells), 0)  # + the empty cell
+    nbr = _stencil(cells_per_axis, box.periodic)[:n_cells]
+    return xw, cells, counts, nbr, counts[nbr].sum(axis=1)
+
+
 def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True, rows=None):
     """Exact (max cell occupancy, max stencil occupancy, neighbour counts (N,)) on a grid
     (same binning and pair arithmetic as `build`): on the host with numpy, one stencil offset
@@ -1097,13 +1128,10 @@ def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True, rows=Non
     (``_COMPILED_COUNT_PAIRS``) with `build` itself (its ``count``, exact at any row width
     when no cell or stencil overflows). ``rows`` (N,) bool: count only those particles'
     neighbours in numpy (the others' counts are 0)."""
-    xw, cells = _wrap_and_bin(cells_per_axis, positions, box)
+    xw, cells, counts, nbr, stencil_sums = _occupancies(cells_per_axis, positions, box)
     r2_own = (factor * np.asarray(h, dtype=xw.dtype)) ** 2
     n = xw.shape[0]
     n_cells = int(np.prod(cells_per_axis))
-    counts = np.append(np.bincount(cells, minlength=n_cells), 0)  # + the empty cell
-    nbr = _stencil(cells_per_axis, box.periodic)[:n_cells]
-    stencil_sums = counts[nbr].sum(axis=1)  # candidates per cell
     occupancy = max(int(counts.max()), 1)
     stencil_occupancy = max(int(stencil_sums.max()), 1)
     if pairs and rows is None and (int(np.dot(counts[:n_cells], stencil_sums))
@@ -1318,11 +1346,9 @@ def _crowded_layout(cells_per_axis, positions, box, occupancy, multiplier, t_ful
     chosen where they save at least half of those and `_CROWDED_SAVING`. With ``minimum``
     (a crowded capacity) the layout is kept and never shrinks; the crowded cells get twice
     the headroom of the rows."""
-    _, cells = _wrap_and_bin(cells_per_axis, positions, box)
+    _, cells, counts, _, sums = _occupancies(cells_per_axis, positions, box)
     n = cells.shape[0]
     m = int(np.prod(cells_per_axis))
-    counts = np.append(np.bincount(cells, minlength=m), 0)
-    sums = counts[_stencil(cells_per_axis, box.periodic)[:m]].sum(axis=1)  # per cell
     per_particle = np.sort(sums[cells])
     per_cell = np.sort(sums[counts[:m] > 0])
     thresholds = np.unique(per_particle)

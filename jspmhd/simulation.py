@@ -853,10 +853,10 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
         changes["cell_capacity"] = max(new.cell_capacity,
                                        math.ceil(multiplier * stats.get("max_occupancy", 0)))
         seen = math.ceil(multiplier * stats.get("max_candidates", 0))
-        if getattr(new, "crowded_rows", 0) > 0:  # the most crowded stencil: a crowded row's
+        if new.crowded:  # the most crowded stencil is a crowded row's
             changes["crowded_candidates"] = max(new.crowded_candidates, seen)
-            if (getattr(cap, "crowded_rows", 0) > 0  # (as many crowded now, or fewer)
-                    and new.stencil_capacity >= cap.stencil_capacity):
+            # (with ordinary rows as wide as before or wider, as many crowded now or fewer)
+            if cap.crowded and new.stencil_capacity >= cap.stencil_capacity:
                 for field, stat in (("crowded_rows", "max_crowded_rows"),
                                     ("crowded_cells", "max_crowded_cells")):
                     changes[field] = max(getattr(new, field), _nb._round_up(
@@ -872,7 +872,7 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
             grow["tail_neighbours"] = math.ceil(multiplier * cap.tail_neighbours)
         if getattr(cap, "stencil_capacity", None) is not None:
             grow["stencil_capacity"] = math.ceil(multiplier * cap.stencil_capacity)
-        if getattr(cap, "crowded_rows", 0) > 0:
+        if cap.crowded:
             grow.update({f: math.ceil(multiplier * getattr(cap, f))
                          for f in ("crowded_rows", "crowded_candidates", "crowded_cells")})
         if cap.two_grids:
@@ -889,26 +889,11 @@ def _grown_config(config: Config, carry: _Carry, fallback: Particles, multiplier
 
 def _buffers_overflowed(cap, stats: dict, box) -> bool:
     """Whether a list with capacity ``cap`` and statistics ``stats`` overflowed a buffer
-    (rows, cells, candidates, crowded or wide rows) or its grid. Its rows were then
-    truncated, and an h solve on them grows h (fewer neighbours, less density): its reaching
-    the skin says nothing of the skin needed."""
-    count = stats.get("max_count", 0)
-    if cap.tail_rows > 0:
-        rows = (count > cap.total_neighbours) or stats.get("max_tail_rows", 0) > cap.tail_rows
-    else:
-        rows = count > cap.max_neighbours
-    most = cap.most_candidates() if hasattr(cap, "most_candidates") else cap.candidates()
-    over = [rows, stats.get("max_occupancy", 0) > cap.cell_capacity,
-            stats.get("max_candidates", 0) > most,
-            not _nb.grid_fits(cap, box, stats.get("max_radius", 0.0))]
-    if getattr(cap, "crowded_rows", 0) > 0:
-        over += [stats.get("max_crowded_rows", 0) > cap.crowded_rows,
-                 stats.get("max_crowded_cells", 0) > cap.crowded_cells]
-    if cap.two_grids:
-        over += [stats.get("max_wide_rows", 0) > cap.wide_rows,
-                 stats.get("max_wide_candidates", 0) > cap.wide_candidates,
-                 stats.get("max_coarse_candidates", 0) > cap.coarse_candidates]
-    return any(bool(o) for o in over)
+    (`jspmhd.neighbours.buffers_overflowed`) or its grid. Its rows were then truncated, and
+    an h solve on them grows h (fewer neighbours, less density): its reaching the skin says
+    nothing of the skin needed."""
+    return bool(_nb.buffers_overflowed(cap, stats)) or not _nb.grid_fits(
+        cap, box, stats.get("max_radius", 0.0))
 
 
 def _with_capacity(config: Config, capacity) -> Config:
@@ -924,13 +909,15 @@ def _halo_short(carry: _Carry) -> bool:
 
 def _describe(cap) -> str:
     tail = (f" + {cap.tail_rows} tail rows of {cap.tail_neighbours}" if cap.tail_rows else "")
-    coarse = (f" + {cap.wide_rows} wide rows on {'x'.join(map(str, cap.coarse_cells_per_axis))}"
-              if cap.two_grids else "")
-    if getattr(cap, "crowded_rows", 0) > 0:
-        coarse = (f", {cap.stencil_capacity} candidates + {cap.crowded_rows} crowded rows of "
-                  f"{cap.crowded_candidates}")
+    if cap.two_grids:
+        grids = f" + {cap.wide_rows} wide rows on {'x'.join(map(str, cap.coarse_cells_per_axis))}"
+    elif cap.crowded:
+        grids = (f", {cap.stencil_capacity} candidates + {cap.crowded_rows} crowded rows of "
+                 f"{cap.crowded_candidates}")
+    else:
+        grids = ""
     return (f"max_neighbours {cap.max_neighbours}{tail}, cell_capacity {cap.cell_capacity}, "
-            f"cells {'x'.join(map(str, cap.cells_per_axis))}{coarse}")
+            f"cells {'x'.join(map(str, cap.cells_per_axis))}{grids}")
 
 
 def _to_numpy_rows(rows: dict, valid) -> dict:

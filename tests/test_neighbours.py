@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 
 import jax
@@ -476,24 +477,32 @@ def test_two_cells_on_a_periodic_axis_rejected():
         nb.build(cap, np.full((4, 2), 0.5), np.full(4, 0.1), box)
 
 
+@contextlib.contextmanager
+def x64_off(x, h):
+    """JAX without 64-bit types for the block: yields x, h as float32 and the periodic
+    unit box in float32."""
+    previous = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", False)
+    try:
+        ndim = x.shape[1]
+        yield (x.astype(np.float32), h.astype(np.float32),
+               Box(np.zeros(ndim, np.float32), np.ones(ndim, np.float32), True))
+    finally:
+        jax.config.update("jax_enable_x64", previous)
+
+
 def test_matches_brute_force_with_x64_off():
     """Without 64-bit types (``jspmhd run --dtype float32``) the hit words are 32-bit: a list
     with more than 32 candidates per particle must still be exact (uint64 words would be
     truncated to uint32 and lose hits silently)."""
     x, h, box = make_case(2, (True, True), "uniform", 1500, seed=5)
-    previous = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", False)
-    try:
-        x32, h32 = x.astype(np.float32), h.astype(np.float32)
-        box32 = Box(np.zeros(2, np.float32), np.ones(2, np.float32), True)
+    with x64_off(x, h) as (x32, h32, box32):
         nl = nb.allocate(x32, h32, box32, support=SUPPORT)
         assert nl.capacity.candidates() > 64  # several words per particle
         got = row_sets(nl)
         ref = nb.brute_force(x32, h32, box32, support=SUPPORT)
         assert not bool(nl.overflow)
         assert got == row_sets(ref)
-    finally:
-        jax.config.update("jax_enable_x64", previous)
 
 
 @pytest.mark.parametrize("unroll", [12, 0])
@@ -702,17 +711,11 @@ def test_crowded_rows_match_brute_force_and_the_one_width_list(ndim, periodic, d
 def test_crowded_rows_match_brute_force_with_x64_off(monkeypatch):
     """Crowded rows with 32-bit hit words (``jspmhd run --dtype float32``): exact."""
     x, h, box = make_case(2, (True, True), "disc", 48, seed=11)
-    previous = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", False)
-    try:
-        x32, h32 = x.astype(np.float32), h.astype(np.float32)
-        box32 = Box(np.zeros(2, np.float32), np.ones(2, np.float32), True)
+    with x64_off(x, h) as (x32, h32, box32):
         cap = crowded_capacity(x32, h32, box32, monkeypatch)
         nl = nb.build(cap, x32, h32, box32)
         assert int(nl.max_crowded_rows) > 0 and not bool(nl.overflow)
         assert row_sets(nl) == row_sets(nb.brute_force(x32, h32, box32, support=SUPPORT))
-    finally:
-        jax.config.update("jax_enable_x64", previous)
 
 
 def test_crowded_rows_flag_every_buffer(monkeypatch):
