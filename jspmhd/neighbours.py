@@ -1121,19 +1121,27 @@ def _occupancies(cells_per_axis, positions, box):
     return xw, cells, counts, nbr, counts[nbr].sum(axis=1)
 
 
-def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True, rows=None):
+def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True, rows=None,
+                 sample=None):
     """Exact (max cell occupancy, max stencil occupancy, neighbour counts (N,)) on a grid
     (same binning and pair arithmetic as `build`): on the host with numpy, one stencil offset
     at a time so that memory stays O(N * cell occupancy), or for many candidate pairs
     (``_COMPILED_COUNT_PAIRS``) with `build` itself (its ``count``, exact at any row width
     when no cell or stencil overflows). ``rows`` (N,) bool: count only those particles'
-    neighbours in numpy (the others' counts are 0)."""
+    neighbours in numpy (the others' counts are 0). ``sample`` (int): where the count would
+    need a compiled `build`, the neighbours of about that many rows (`_sample_rows`) are
+    counted in numpy instead and the others' counts are -1 (an estimate of the largest
+    count, for a list whose caller checks its overflow)."""
     xw, cells, counts, nbr, stencil_sums = _occupancies(cells_per_axis, positions, box)
     r2_own = (factor * np.asarray(h, dtype=xw.dtype)) ** 2
     n = xw.shape[0]
     n_cells = int(np.prod(cells_per_axis))
     occupancy = max(int(counts.max()), 1)
     stencil_occupancy = max(int(stencil_sums.max()), 1)
+    sampled = None
+    if pairs and rows is None and (int(np.dot(counts[:n_cells], stencil_sums))
+                                   > _COMPILED_COUNT_PAIRS) and sample is not None:
+        rows = sampled = _sample_rows(np.asarray(h), stencil_sums[cells], sample)
     if pairs and rows is None and (int(np.dot(counts[:n_cells], stencil_sums))
                                    > _COMPILED_COUNT_PAIRS):
         # support * (1 + skin) = factor: the same radii as the list being sized; capacities
@@ -1166,7 +1174,25 @@ def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True, rows=Non
             r2 = r2 + diff * diff
         hit = (r2 < np.maximum(r2_own[a], r2_own[b])) & (a != b)
         neighbours += np.bincount(a[hit], minlength=n)
+    if sampled is not None:
+        neighbours = np.where(sampled, neighbours, -1)
     return occupancy, stencil_occupancy, neighbours
+
+
+def _sample_rows(h, stencil_occupancy, sample: int):
+    """(N,) bool: about ``sample`` rows whose neighbour counts estimate the largest one:
+    the particles with the largest h and those in the most crowded stencils (a quarter of
+    the sample each), and the rest spread evenly over the particles."""
+    n = h.shape[0]
+    rows = np.zeros(n, bool)
+    if n <= sample:
+        rows[:] = True
+        return rows
+    quarter = sample // 4
+    rows[np.argpartition(h, n - quarter)[n - quarter:]] = True
+    rows[np.argpartition(stencil_occupancy, n - quarter)[n - quarter:]] = True
+    rows[np.linspace(0, n - 1, sample - 2 * quarter).astype(np.int64)] = True
+    return rows
 
 
 def _listed_count(capacity, positions, smoothing_length, box):
@@ -1245,7 +1271,7 @@ def _wide_counts(cells_per_axis, coarse_cells_per_axis, positions, h, box, facto
 def _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier, minimum=None,
                     quantile=None, coarse_cells_per_axis=None, counts=None,
                     occupancy_multiplier=None, tail_multiplier=1.0, min_wide_rows=0,
-                    wide_stencil=0.5, crowded=True):
+                    wide_stencil=0.5, crowded=True, sample=None):
     """Count the cell and stencil occupancies and the neighbours exactly on this grid (host
     side, numpy): the capacity with those counts times ``multiplier`` (and at least the
     capacities of ``minimum``, if given); with ``quantile`` the rows are as wide as that
@@ -1258,7 +1284,8 @@ def _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier
     instead, and the tail rows are ``tail_multiplier``
     times as wide as the counts need. ``min_wide_rows``: (two grids) at least this many wide
     rows, and ``wide_stencil`` times as many wide candidates (room for particles that become
-    wide later). ``crowded``: (one grid) crowded rows where they pay (`_crowded_layout`)."""
+    wide later). ``crowded``: (one grid) crowded rows where they pay (`_crowded_layout`).
+    ``sample``: (with ``quantile=None``) `size`'s ``sampled_counts``."""
     x = np.asarray(positions)  # (host side: numpy, nothing compiled)
     h = np.asarray(h, dtype=x.dtype)
     probe = NeighbourCapacity(1, 1, cells_per_axis, support, skin)
@@ -1274,7 +1301,8 @@ def _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier
     two = {}
     if coarse_cells_per_axis is not None:
         _, coarse_occ, counted = _host_counts(coarse_cells_per_axis, x, h, box,
-                                              probe.radius_factor, pairs=counts is None)
+                                              probe.radius_factor, pairs=counts is None,
+                                              sample=sample)
         occ, stencil_occ, _ = _host_counts(cells_per_axis, x, h, box, probe.radius_factor,
                                            pairs=False)
         n_wide, wide_occ = _wide_counts(cells_per_axis, coarse_cells_per_axis, x, h, box,
@@ -1292,8 +1320,10 @@ def _sized_capacity(cells_per_axis, positions, h, box, support, skin, multiplier
                for k, v in two.items()}
     else:
         occ, stencil_occ, counted = _host_counts(cells_per_axis, x, h, box,
-                                                 probe.radius_factor, pairs=counts is None)
+                                                 probe.radius_factor, pairs=counts is None,
+                                                 sample=sample)
     counts = counted if counts is None else np.asarray(counts, dtype=np.int64)
+    counts = counts[counts >= 0]  # (the counted rows of a sample)
     k, rows, width = _main_width(counts, multiplier, quantile, n)
     width = _round_up(math.ceil(tail_multiplier * width), 4) if rows > 0 else width
     c = math.ceil(occupancy * occ)
@@ -1400,6 +1430,7 @@ def size(
     wide_fraction: float = 0.0,
     wide_stencil: float = 0.5,
     crowded: bool = True,
+    sampled_counts: int | None = None,
 ) -> NeighbourCapacity:
     """The `NeighbourCapacity` of a neighbour list for these particles (host side, numpy;
     nothing is compiled). `allocate` is this and `build`.
@@ -1454,6 +1485,11 @@ def size(
             rows (`NeighbourCapacity.crowded_rows`) where they save at least half of a
             build's distance tests and table entries (True); False: every row tests as many
             candidates as the most crowded stencil needs.
+        sampled_counts: (with ``quantile=None``) where counting every particle's neighbours
+            would need a compiled `build` (many candidate pairs), count those of about this
+            many particles in numpy instead: the largest h, the most crowded stencils and an
+            even spread (a first list whose ``overflow`` the caller checks, e.g. the setup's
+            h solve); None: every count exact.
 
     Returns:
         The `NeighbourCapacity` (what a static config stores).
@@ -1472,8 +1508,11 @@ def size(
     if not 0.0 <= wide_fraction <= 1.0 or not 0.0 < wide_stencil <= 1.0:
         raise ValueError(f"neighbours: wide_fraction must be in [0, 1] and wide_stencil in "
                          f"(0, 1], got {wide_fraction} and {wide_stencil}")
+    if sampled_counts is not None and (quantile is not None or sampled_counts < 1):
+        raise ValueError(f"neighbours: sampled_counts must be a positive int with "
+                         f"quantile=None, got {sampled_counts} with quantile={quantile}")
     extra = dict(occupancy_multiplier=occupancy_multiplier, tail_multiplier=tail_multiplier,
-                 crowded=crowded)
+                 crowded=crowded, sample=sampled_counts)
     radius = float(support) * (1.0 + float(skin)) * float(np.max(h))
     width = max(radius * cell_margin, float(min_cell_width or 0.0))
     nc = _grid(box, width, x.shape[0], max_cells)

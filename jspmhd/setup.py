@@ -84,6 +84,9 @@ _FIRST_SKIN = {1: 0.5, 2: 0.3, 3: 0.2}
 # rerun loads either program from the cache and then the unoptimised one costs its slower
 # run (the rotor's setup: 1.62 s cold and 0.92 s again at 25 M, 2.09 / 0.65 s at 2^24)
 _SETUP_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
+# the first pass's neighbour counts from this many particles, where counting all of them
+# would need a compiled build (`jspmhd.neighbours.size`'s ``sampled_counts``)
+_SAMPLED_COUNTS = 4096
 _UNOPTIMISED_TESTS = 2**24
 
 
@@ -144,8 +147,13 @@ def _solve_density(x, m, h, config: Config, headroom: Headroom, fields=None):
         # converges in one or two passes instead of creeping up by the run's skin)
         # (one width of candidate rows: crowded rows are compiled code of their own, which
         # one build does not repay; the rotor's pass compiled 0.4-0.6 s longer with them)
+        # (the first pass's row width from a sample's counts where counting all would
+        # compile a build of its own: the 3D blast wave's sizing compiled ~1 s; the pass
+        # reports an overflow if the sample missed the largest count, and the next pass is
+        # sized on exact counts)
         capacity = _nb.size(x, h, box, support=kernel.support, skin=skin, quantile=None,
-                            crowded=False)
+                            crowded=False,
+                            sampled_counts=_SAMPLED_COUNTS if attempt == 0 else None)
         dens, overflow, failed, counts, covered, thermo = _density_pass(capacity, x, m, h, cfg,
                                                                         fields)
         h = np.asarray(dens.h)

@@ -175,3 +175,49 @@ def test_run_widens_a_skin_that_h_outgrows(tmp_path):
     # add zeros): equal to the round-off accumulated over the run's steps
     np.testing.assert_allclose(final.x, ref.x, rtol=0, atol=1e-12)
     np.testing.assert_allclose(final.energy, ref.energy, rtol=1e-10)
+
+
+def test_setup_sized_from_a_sample_that_misses_the_crowded_rows_sizes_again(monkeypatch):
+    """The setup's first neighbour list is sized from a sample's counts where counting every
+    particle would compile a build: a sample of the emptiest stencils (it misses the clump's
+    large counts) makes that list overflow, and the next pass, sized on exact counts, ends
+    at the solution of the exactly sized setup (both within the solve's tolerance of it) and
+    sizes the run's list the same."""
+    from jspmhd import neighbours as nb
+    from jspmhd import setup
+
+    rng = np.random.default_rng(5)
+    box = jspmhd.Box([0.0, 0.0], [1.0, 1.0], periodic=True)
+    cfg = jspmhd.Config(box=box)
+    # a jittered lattice compressed toward x = 0 and y = 0 (density contrast ~3 per axis)
+    grid = jspmhd.lattice(box, 28)
+    u = (grid + 0.2 / 28 * rng.standard_normal(grid.shape)) % 1
+    x = (u - 0.5 * np.sin(2 * np.pi * u) / (2 * np.pi)) % 1
+    m = np.full(len(x), 1.0 / len(x))
+    h0 = np.full(len(x), 1.2 / 28)
+    exact = setup.solve_density(x, m, h0, cfg)
+
+    monkeypatch.setattr(nb, "_COMPILED_COUNT_PAIRS", 0)
+
+    def emptiest(h, stencil_occupancy, sample):
+        rows = np.zeros(h.shape[0], bool)
+        rows[np.argsort(stencil_occupancy, kind="stable")[:sample]] = True
+        return rows
+
+    overflowed = []
+    original = setup._density_pass
+
+    def spied(capacity, *args):
+        out = original(capacity, *args)
+        overflowed.append(bool(out[1]))
+        return out
+
+    monkeypatch.setattr(nb, "_sample_rows", emptiest)
+    monkeypatch.setattr(setup, "_SAMPLED_COUNTS", 64)
+    monkeypatch.setattr(setup, "_density_pass", spied)
+    sampled = setup.solve_density(x, m, h0, cfg)
+    assert overflowed[0] and not overflowed[-1]
+    tolerance = cfg.density_tolerance
+    np.testing.assert_allclose(np.asarray(sampled[0]), np.asarray(exact[0]), rtol=tolerance)
+    np.testing.assert_allclose(np.asarray(sampled[1]), np.asarray(exact[1]), rtol=tolerance)
+    assert sampled[3] == exact[3]

@@ -191,6 +191,41 @@ def test_compiled_sizing_counts_equal_the_numpy_ones(ndim, periodic, dist, n, mo
     assert nb.size(x, h, box, support=SUPPORT) == numpy_cap
 
 
+@pytest.mark.parametrize("ndim,periodic,dist,n", [CASES[5], CASES[6]])
+def test_sampled_sizing_counts_are_exact_on_their_rows(ndim, periodic, dist, n, monkeypatch):
+    """Where counting every particle would compile a build, ``sample`` counts a few rows in
+    numpy: brute force's counts on them (the largest h and the most crowded stencils among
+    them), -1 on the others; `size` with ``sampled_counts`` at least N is the exact sizing,
+    and on a lattice (every count the same) any sample sizes the list as the exact count."""
+    x, h, box = make_case(ndim, periodic, dist, n, seed=ndim * 10 + len(dist))
+    h = h * (1.0 + 0.5 * np.random.default_rng(3).random(n))  # spread h: a largest one
+    cells = nb.size(x, h, box, support=SUPPORT).cells_per_axis
+    factor = SUPPORT * (1 + nb.DEFAULT_SKIN)
+    exact = nb.size(x, h, box, support=SUPPORT, quantile=None)
+    monkeypatch.setattr(nb, "_COMPILED_COUNT_PAIRS", 0)
+    occupancy, stencil_occupancy, counts = nb._host_counts(cells, x, h, box, factor,
+                                                           sample=64)
+    counted = counts >= 0
+    assert 32 <= counted.sum() <= 64
+    brute = np.asarray(nb.brute_force(x, h, box, support=SUPPORT).count)
+    np.testing.assert_array_equal(counts[counted], brute[counted])
+    assert counted[np.argmax(h)]
+    _, cell_of, _, _, stencil_sums = nb._occupancies(cells, x, box)
+    assert stencil_sums[cell_of[counted]].max() == stencil_occupancy
+    assert (occupancy, stencil_occupancy) == nb._host_counts(cells, x, h, box, factor,
+                                                             pairs=False)[:2]
+    assert nb.size(x, h, box, support=SUPPORT, quantile=None, sampled_counts=n) == exact
+    xl, hl = lattice(12, 3)
+    lattice_box = Box(np.zeros(3), np.ones(3), (True, True, True))
+    monkeypatch.setattr(nb, "_COMPILED_COUNT_PAIRS", 2**40)
+    lattice_exact = nb.size(xl, hl, lattice_box, support=SUPPORT, quantile=None)
+    monkeypatch.setattr(nb, "_COMPILED_COUNT_PAIRS", 0)
+    assert nb.size(xl, hl, lattice_box, support=SUPPORT, quantile=None,
+                   sampled_counts=16) == lattice_exact
+    with pytest.raises(ValueError, match="sampled_counts"):
+        nb.size(x, h, box, support=SUPPORT, sampled_counts=16)  # (the default quantile)
+
+
 @pytest.mark.parametrize("ndim,periodic,dist,n", [CASES[0], CASES[5], CASES[7], CASES[8]])
 def test_counts_on_a_wider_list_equal_the_sizing_counts(ndim, periodic, dist, n):
     """`listed_counts` on a list with a wider skin, at radii grown by up to that skin (as a
