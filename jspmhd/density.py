@@ -133,7 +133,11 @@ def _solve(kernel, ndim, tolerance, max_iterations, own, rows, m, hfact, h0, h_u
         f = _residual(kernel, ndim, rows, m, hfact, h)
         df = _residual_dh(kernel, ndim, rows, m, hfact, h)
         safe = jnp.where(df < 0, df, -1.0)
-        h_new = jnp.where(df < 0, h - f / safe, 1.2 * h)  # f' >= 0: not Newton-safe, grow
+        # f' >= 0: not Newton-safe; a step toward the root instead (f > 0 below it: grow,
+        # f < 0 above it: shrink; growing there too left clumped particles of a random
+        # distribution cycling without converging)
+        toward = jnp.where(f > 0, 1.2 * h, 0.8 * h)
+        h_new = jnp.where(df < 0, h - f / safe, toward)
         h_new = jnp.clip(h_new, 0.7 * h, 1.3 * h)  # damp wild steps
         h_new = jnp.minimum(h_new, h_upper)
         return h_new

@@ -221,3 +221,25 @@ def test_setup_sized_from_a_sample_that_misses_the_crowded_rows_sizes_again(monk
     np.testing.assert_allclose(np.asarray(sampled[0]), np.asarray(exact[0]), rtol=tolerance)
     np.testing.assert_allclose(np.asarray(sampled[1]), np.asarray(exact[1]), rtol=tolerance)
     assert sampled[3] == exact[3]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_setup_of_uniformly_random_particles_converges_to_the_summation_density(seed):
+    """Uniformly random positions (Poisson clumps: a particle with three close neighbours
+    has its root at a small h, where f' >= 0 on the way): the h solve converges, and h and
+    rho satisfy rho = m (hfact/h)^nu and the density summation (eq. 12, brute force over
+    all pairs) to round-off. Growing h wherever f' >= 0 left these cycling."""
+    rng = np.random.default_rng(seed)
+    n = 800
+    box = jspmhd.Box([0.0, 0.0], [1.0, 1.0], periodic=True)
+    cfg = jspmhd.Config(box=box)
+    x = rng.random((n, 2))
+    p, cfg = jspmhd.make_particles(cfg, x, 1.0 / n, P=1.0)
+    h, rho = np.asarray(p.h), np.asarray(p.rho)
+    np.testing.assert_allclose(rho, (1.0 / n) * (float(cfg.hfact) / h) ** 2, rtol=1e-10)
+    d = x[:, None, :] - x[None, :, :]
+    d -= np.round(d)
+    r = np.sqrt(np.sum(d * d, axis=-1))
+    direct = (1.0 / n) * np.sum(np.asarray(cfg.kernel.value(jnp.asarray(r), jnp.asarray(h)[:, None],
+                                                            2)), axis=1)
+    np.testing.assert_allclose(rho, direct, rtol=1e-10)
