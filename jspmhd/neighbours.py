@@ -1138,12 +1138,12 @@ def _host_counts(cells_per_axis, positions, h, box, factor, pairs=True, rows=Non
     n_cells = int(np.prod(cells_per_axis))
     occupancy = max(int(counts.max()), 1)
     stencil_occupancy = max(int(stencil_sums.max()), 1)
+    many = pairs and rows is None and (int(np.dot(counts[:n_cells], stencil_sums))
+                                       > _COMPILED_COUNT_PAIRS)
     sampled = None
-    if pairs and rows is None and (int(np.dot(counts[:n_cells], stencil_sums))
-                                   > _COMPILED_COUNT_PAIRS) and sample is not None:
+    if many and sample is not None:
         rows = sampled = _sample_rows(np.asarray(h), stencil_sums[cells], sample)
-    if pairs and rows is None and (int(np.dot(counts[:n_cells], stencil_sums))
-                                   > _COMPILED_COUNT_PAIRS):
+    elif many:
         # support * (1 + skin) = factor: the same radii as the list being sized; capacities
         # rounded up (the counts stay exact) so that similar states share the compiled probe
         probe = NeighbourCapacity(1, _round_up(occupancy, 8), cells_per_axis, factor, 0.0,
