@@ -96,7 +96,10 @@ def _residual_dh(kernel, ndim, rows, m, hfact, h):
 def solve_smoothing_length(kernel: AbstractKernel, ndim: int, tolerance: float,
                            max_iterations: int, r, m: Array, m_b, hfact: Array, h0: Array,
                            h_upper: Array, rows=LOCAL):
-    """Solve for h by Newton-Raphson.
+    """Solve for h by Newton-Raphson on f(h) = m (hfact/h)^nu - rho_sum(h) (positive below
+    the root, negative above it). Where f' >= 0 (Newton not safe) the step is x1.2 or x0.8
+    toward the root by the sign of f; every step is damped to [0.7 h, 1.3 h] and clamped to
+    ``h_upper``.
 
     Args:
         kernel, ndim, tolerance, max_iterations: static settings.
