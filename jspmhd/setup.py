@@ -84,10 +84,10 @@ _FIRST_SKIN = {1: 0.5, 2: 0.3, 3: 0.2}
 # rerun loads either program from the cache and then the unoptimised one costs its slower
 # run (the rotor's setup: 1.62 s cold and 0.92 s again at 25 M, 2.09 / 0.65 s at 2^24)
 _SETUP_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
+_UNOPTIMISED_TESTS = 2**24
 # the first pass's neighbour counts from this many particles, where counting all of them
 # would need a compiled build (`jspmhd.neighbours.size`'s ``sampled_counts``)
 _SAMPLED_COUNTS = 4096
-_UNOPTIMISED_TESTS = 2**24
 
 
 def _density_pass_fn(capacity, x, m, h, config: Config, fields=None):
